@@ -1,0 +1,9 @@
+//! sensorbox: acquisition daemon and reader stage for a multi-view RGB-D agricultural sensor box.
+//!
+//! Layers, with dependencies pointing one way: `geom` and `sample` (the shared model) <- `session`
+//! (the recording format, knows no pipeline) <- `sim` (the simulated box, writes through the
+//! recorder) <- the CLI. Device drivers live in their own crates under `drivers/`.
+
+pub mod geom;
+pub mod sample;
+pub mod sim;
