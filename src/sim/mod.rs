@@ -1,4 +1,5 @@
 //! The simulated sensor box: a vineyard block, a robot driving a loop around one row, and
 //! models of every sensor at its real rate with its datasheet errors.
 
+pub mod layout;
 pub mod rng;
