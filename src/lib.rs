@@ -7,3 +7,5 @@
 pub mod geom;
 pub mod sample;
 pub mod sim;
+pub mod session;
+pub mod timefmt;

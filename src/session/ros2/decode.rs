@@ -1,0 +1,225 @@
+//! CDR decoders for the messages the recorder writes, for the reader stage and for tests.
+//! They read what any ROS 2 publisher writes for these types, not only this recorder.
+
+use super::cdr::{CdrError, CdrReader};
+use crate::geom::{Quat, Vec3};
+use crate::sample::PixelFormat;
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Header<'a> {
+    pub stamp_ns: i64,
+    pub frame_id: &'a str,
+}
+
+fn header<'a>(r: &mut CdrReader<'a>) -> Result<Header<'a>, CdrError> {
+    let sec = r.i32()? as i64;
+    let nsec = r.u32()? as i64;
+    Ok(Header { stamp_ns: sec * 1_000_000_000 + nsec, frame_id: r.string()? })
+}
+
+fn vec3(r: &mut CdrReader) -> Result<Vec3, CdrError> {
+    Ok(Vec3::new(r.f64()?, r.f64()?, r.f64()?))
+}
+
+fn quat(r: &mut CdrReader) -> Result<Quat, CdrError> {
+    let (x, y, z, w) = (r.f64()?, r.f64()?, r.f64()?, r.f64()?);
+    Ok(Quat::new(w, x, y, z))
+}
+
+/// Only the header of any message that starts with `std_msgs/Header`.
+pub fn header_of(data: &[u8]) -> Result<Header<'_>, CdrError> {
+    header(&mut CdrReader::new(data)?)
+}
+
+/// A `sensor_msgs/Image`, borrowing its pixels.
+#[derive(Debug)]
+pub struct ImageView<'a> {
+    pub header: Header<'a>,
+    pub height: u32,
+    pub width: u32,
+    pub encoding: &'a str,
+    pub format: Option<PixelFormat>,
+    pub is_bigendian: bool,
+    pub step: u32,
+    pub data: &'a [u8],
+}
+
+pub fn image(data: &[u8]) -> Result<ImageView<'_>, CdrError> {
+    let mut r = CdrReader::new(data)?;
+    let header = header(&mut r)?;
+    let height = r.u32()?;
+    let width = r.u32()?;
+    let encoding = r.string()?;
+    let is_bigendian = r.u8()? != 0;
+    let step = r.u32()?;
+    let data = r.bytes()?;
+    Ok(ImageView {
+        header,
+        height,
+        width,
+        encoding,
+        format: PixelFormat::from_ros_encoding(encoding),
+        is_bigendian,
+        step,
+        data,
+    })
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct ImuMsg {
+    pub stamp_ns: i64,
+    pub frame_id: String,
+    pub orientation: Quat,
+    pub orientation_cov: [f64; 9],
+    pub angular_velocity: Vec3,
+    pub angular_velocity_cov: [f64; 9],
+    pub linear_acceleration: Vec3,
+    pub linear_acceleration_cov: [f64; 9],
+}
+
+pub fn imu(data: &[u8]) -> Result<ImuMsg, CdrError> {
+    let mut r = CdrReader::new(data)?;
+    let h = header(&mut r)?;
+    Ok(ImuMsg {
+        stamp_ns: h.stamp_ns,
+        frame_id: h.frame_id.to_string(),
+        orientation: quat(&mut r)?,
+        orientation_cov: r.f64_array()?,
+        angular_velocity: vec3(&mut r)?,
+        angular_velocity_cov: r.f64_array()?,
+        linear_acceleration: vec3(&mut r)?,
+        linear_acceleration_cov: r.f64_array()?,
+    })
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct OdometryMsg {
+    pub stamp_ns: i64,
+    pub frame_id: String,
+    pub child_frame_id: String,
+    pub position: Vec3,
+    pub orientation: Quat,
+    pub pose_cov: [f64; 36],
+    pub linear_velocity: Vec3,
+    pub angular_velocity: Vec3,
+    pub twist_cov: [f64; 36],
+}
+
+pub fn odometry(data: &[u8]) -> Result<OdometryMsg, CdrError> {
+    let mut r = CdrReader::new(data)?;
+    let h = header(&mut r)?;
+    Ok(OdometryMsg {
+        stamp_ns: h.stamp_ns,
+        frame_id: h.frame_id.to_string(),
+        child_frame_id: r.string()?.to_string(),
+        position: vec3(&mut r)?,
+        orientation: quat(&mut r)?,
+        pose_cov: r.f64_array()?,
+        linear_velocity: vec3(&mut r)?,
+        angular_velocity: vec3(&mut r)?,
+        twist_cov: r.f64_array()?,
+    })
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct NavSatFixMsg {
+    pub stamp_ns: i64,
+    pub frame_id: String,
+    pub status: i8,
+    pub service: u16,
+    pub latitude: f64,
+    pub longitude: f64,
+    pub altitude: f64,
+    pub position_cov: [f64; 9],
+    pub position_cov_type: u8,
+}
+
+pub fn nav_sat_fix(data: &[u8]) -> Result<NavSatFixMsg, CdrError> {
+    let mut r = CdrReader::new(data)?;
+    let h = header(&mut r)?;
+    Ok(NavSatFixMsg {
+        stamp_ns: h.stamp_ns,
+        frame_id: h.frame_id.to_string(),
+        status: r.i8()?,
+        service: r.u16()?,
+        latitude: r.f64()?,
+        longitude: r.f64()?,
+        altitude: r.f64()?,
+        position_cov: r.f64_array()?,
+        position_cov_type: r.u8()?,
+    })
+}
+
+/// The bytes of a `std_msgs/UInt8MultiArray` (layout ignored).
+pub fn uint8_multi_array(data: &[u8]) -> Result<&[u8], CdrError> {
+    let mut r = CdrReader::new(data)?;
+    let dims = r.u32()?;
+    for _ in 0..dims {
+        r.string()?;
+        r.u32()?;
+        r.u32()?;
+    }
+    r.u32()?; // data_offset
+    r.bytes()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sample::*;
+    use crate::session::ros2::encode;
+    use std::sync::Arc;
+
+    #[test]
+    fn image_round_trip() {
+        let img = Image { width: 2, height: 2, format: PixelFormat::Z16, step: 4, data: Arc::from(&[1u8, 2, 3, 4, 5, 6, 7, 8][..]) };
+        let b = encode::encode_payload(Vec::new(), 1_700_000_000_123_456_789, "cam_depth", &Payload::Image(img));
+        let v = image(&b).unwrap();
+        assert_eq!(v.header.stamp_ns, 1_700_000_000_123_456_789);
+        assert_eq!(v.header.frame_id, "cam_depth");
+        assert_eq!((v.width, v.height, v.step, v.encoding), (2, 2, 4, "16UC1"));
+        assert_eq!(v.data, &[1, 2, 3, 4, 5, 6, 7, 8]);
+    }
+
+    #[test]
+    fn imu_and_odometry_round_trip() {
+        let m = Imu {
+            orientation: Some(Quat::from_euler(0.1, 0.2, 0.3)),
+            orientation_cov: cov3_diag([0.01, 0.01, 0.02]),
+            angular_velocity: Vec3::new(0.1, -0.2, 0.3),
+            angular_velocity_cov: cov3_diag([1e-4; 3]),
+            linear_acceleration: Vec3::new(0.0, 0.1, 9.81),
+            linear_acceleration_cov: cov3_diag([1e-3; 3]),
+        };
+        let b = encode::encode_payload(Vec::new(), 5, "imu", &Payload::Imu(m.clone()));
+        let d = imu(&b).unwrap();
+        assert_eq!(d.orientation, m.orientation.unwrap());
+        assert_eq!(d.linear_acceleration, m.linear_acceleration);
+        assert_eq!(d.orientation_cov, m.orientation_cov);
+
+        let o = Odometry {
+            child_frame_id: Arc::from("t265_pose_frame"),
+            position: Vec3::new(1.0, 2.0, 3.0),
+            orientation: Quat::from_euler(0.0, 0.0, 1.0),
+            pose_cov: cov6_diag([0.1; 6]),
+            linear_velocity: Vec3::new(0.5, 0.0, 0.0),
+            angular_velocity: Vec3::new(0.0, 0.0, 0.1),
+            twist_cov: cov6_diag([0.2; 6]),
+        };
+        let b = encode::encode_payload(Vec::new(), 7, "t265_odom_frame", &Payload::Odometry(o.clone()));
+        let d = odometry(&b).unwrap();
+        assert_eq!(d.child_frame_id, "t265_pose_frame");
+        assert_eq!(d.orientation, o.orientation);
+        assert_eq!(d.twist_cov, o.twist_cov);
+    }
+
+    #[test]
+    fn truncated_message_is_an_error_not_a_panic() {
+        let b = encode::encode_payload(Vec::new(), 5, "x", &Payload::Raw(Arc::from(&[1u8, 2, 3][..])));
+        assert_eq!(uint8_multi_array(&b).unwrap(), &[1, 2, 3]);
+        for cut in 0..b.len() {
+            let _ = uint8_multi_array(&b[..cut]);
+            let _ = imu(&b[..cut]);
+        }
+    }
+}

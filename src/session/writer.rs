@@ -1,0 +1,460 @@
+//! One device's MCAP files: the recorder's write path.
+//!
+//! Each device writes its own file (`<device>.mcap`), so a stuck or failing device cannot spoil
+//! the others and per-device compression is possible (MCAP compresses per chunk, and a chunk
+//! mixes the channels of one file). Every option is a trade-off, documented on [`WriterOptions`].
+
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::io::{BufWriter, ErrorKind};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+
+use crate::sample::{Payload, Sample};
+use crate::session::manifest::Intrinsics;
+use crate::session::ros2::{self, encode, Qos};
+
+/// Chunk compression of a device's files.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Compression {
+    /// Default. On the box's load (257 MB/s of mostly noisy images) zstd gains ~1.25x for ~0.6
+    /// of a core and lz4 ~1.01x (BENCHMARKS.md): record raw, compress offline if needed.
+    #[default]
+    None,
+    /// zstd level 1: for low-rate devices, or when disk space matters more than CPU.
+    Zstd,
+    /// lz4: cheap, but gains almost nothing on camera images.
+    Lz4,
+}
+
+/// When a device's recording moves on to a new file.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SplitPolicy {
+    /// Start a new file once the current one holds this many bytes.
+    #[serde(default)]
+    pub max_bytes: Option<u64>,
+    /// Start a new file once the current one spans this many seconds of log time.
+    #[serde(default)]
+    pub max_seconds: Option<f64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct WriterOptions {
+    pub compression: Compression,
+    /// Uncompressed chunk size. Larger chunks cost fewer index records; a process crash loses
+    /// the unfinished chunk, so this bounds the loss of a fast stream (4 MiB = ~16 ms of the
+    /// full load).
+    pub chunk_bytes: u64,
+    /// A chunk is closed at least this often, in wall time and in log time, so a killed writer
+    /// loses at most this much of a slow stream.
+    pub flush_interval_ms: u64,
+    /// `fdatasync` at least this often, so a power cut loses at most about this much.
+    pub fsync_interval_ms: u64,
+    pub split: SplitPolicy,
+}
+
+impl Default for WriterOptions {
+    fn default() -> Self {
+        WriterOptions {
+            compression: Compression::None,
+            chunk_bytes: 4 << 20,
+            flush_interval_ms: 1000,
+            fsync_interval_ms: 1000,
+            split: SplitPolicy::default(),
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum WriterError {
+    #[error("{path}: disk full while writing {device}: the files up to the last flush are intact")]
+    DiskFull { path: PathBuf, device: String },
+    #[error("{path}: cannot write {device}: {source}")]
+    Io { path: PathBuf, device: String, source: std::io::Error },
+    #[error("{path}: MCAP writer for {device} failed: {source}")]
+    Mcap { path: PathBuf, device: String, source: mcap::McapError },
+    #[error("{device}: {source}")]
+    Schema { device: String, source: ros2::UnknownType },
+    #[error("{device}: stream {topic} was not declared")]
+    UnknownStream { device: String, topic: String },
+}
+
+/// A stream a device writes: topic, ROS type and QoS.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StreamDef {
+    pub topic: String,
+    pub ros_type: String,
+    pub qos: Qos,
+}
+
+impl StreamDef {
+    pub fn new(topic: &str, ros_type: &str, qos: Qos) -> Self {
+        StreamDef { topic: topic.into(), ros_type: ros_type.into(), qos }
+    }
+}
+
+/// Per-stream counters, kept across file splits.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct StreamStats {
+    pub messages: u64,
+    pub bytes: u64,
+    /// Sequence gaps seen (samples lost before they reached the recorder).
+    pub source_drops: u64,
+    pub last_seq: Option<u64>,
+    pub first_log_ns: Option<u64>,
+    pub last_log_ns: Option<u64>,
+}
+
+struct OpenFile {
+    path: PathBuf,
+    writer: mcap::Writer<BufWriter<File>>,
+    /// A second handle on the file for `fdatasync`: the crate offers no access to its writer.
+    sync_handle: File,
+    channel_ids: Vec<u16>,
+    first_log_ns: Option<u64>,
+    bytes: u64,
+}
+
+/// Writes one device's streams into its MCAP file(s).
+pub struct DeviceWriter {
+    dir: PathBuf,
+    device: String,
+    opts: WriterOptions,
+    library: String,
+    streams: Vec<StreamDef>,
+    index: HashMap<String, usize>,
+    stats: Vec<StreamStats>,
+    /// Written at the start of every file so each file alone has the device's frames.
+    tf_static: Vec<encode::StaticTransform>,
+    file: Option<OpenFile>,
+    files: Vec<String>,
+    buf: Vec<u8>,
+    last_flush_wall: Instant,
+    last_flush_log_ns: u64,
+    last_sync_wall: Instant,
+    unflushed: bool,
+}
+
+impl DeviceWriter {
+    /// Opens `<dir>/<device>.mcap` and declares `streams` in it.
+    pub fn create(
+        dir: &Path,
+        device: &str,
+        opts: WriterOptions,
+        streams: Vec<StreamDef>,
+        tf_static: Vec<encode::StaticTransform>,
+    ) -> Result<DeviceWriter, WriterError> {
+        let mut w = DeviceWriter {
+            dir: dir.to_path_buf(),
+            device: device.to_string(),
+            opts,
+            library: format!("sensorbox {}", env!("CARGO_PKG_VERSION")),
+            streams: Vec::new(),
+            index: HashMap::new(),
+            stats: Vec::new(),
+            tf_static,
+            file: None,
+            files: Vec::new(),
+            buf: Vec::new(),
+            last_flush_wall: Instant::now(),
+            last_flush_log_ns: 0,
+            last_sync_wall: Instant::now(),
+            unflushed: false,
+        };
+        for s in streams {
+            w.index.insert(s.topic.clone(), w.streams.len());
+            w.streams.push(s);
+            w.stats.push(StreamStats::default());
+        }
+        w.open_file(&format!("{device}.mcap"), None)?;
+        Ok(w)
+    }
+
+    pub fn device(&self) -> &str {
+        &self.device
+    }
+
+    fn io_err(&self, path: &Path, e: std::io::Error) -> WriterError {
+        if e.kind() == ErrorKind::StorageFull || e.raw_os_error() == Some(libc::ENOSPC) {
+            WriterError::DiskFull { path: path.to_path_buf(), device: self.device.clone() }
+        } else {
+            WriterError::Io { path: path.to_path_buf(), device: self.device.clone(), source: e }
+        }
+    }
+
+    fn mcap_err(&self, path: &Path, e: mcap::McapError) -> WriterError {
+        match e {
+            mcap::McapError::Io(io) => self.io_err(path, io),
+            other => WriterError::Mcap { path: path.to_path_buf(), device: self.device.clone(), source: other },
+        }
+    }
+
+    fn open_file(&mut self, name: &str, log_ns: Option<u64>) -> Result<(), WriterError> {
+        let path = self.dir.join(name);
+        let file = File::create_new(&path).map_err(|e| self.io_err(&path, e))?;
+        let sync_handle = file.try_clone().map_err(|e| self.io_err(&path, e))?;
+        let compression = match self.opts.compression {
+            Compression::None => None,
+            Compression::Zstd => Some(mcap::Compression::Zstd),
+            Compression::Lz4 => Some(mcap::Compression::Lz4),
+        };
+        let options = mcap::WriteOptions::new()
+            .profile("ros2")
+            .library(self.library.clone())
+            .compression(compression)
+            // zstd level 1: the crate's default (3) does not keep up with the cameras here.
+            .compression_level(1)
+            // Compression runs on the writer thread; extra zstd workers only compete for the cores.
+            .compression_threads(0)
+            .chunk_size(Some(self.opts.chunk_bytes));
+        let writer = options
+            .create(BufWriter::with_capacity(1 << 20, file))
+            .map_err(|e| self.mcap_err(&path, e))?;
+        self.file = Some(OpenFile { path, writer, sync_handle, channel_ids: Vec::new(), first_log_ns: log_ns, bytes: 0 });
+        self.files.push(name.to_string());
+        for i in 0..self.streams.len() {
+            self.add_channel(i)?;
+        }
+        if !self.tf_static.is_empty() {
+            self.write_tf_static(log_ns.unwrap_or(0))?;
+        }
+        // Make the file self-describing at once: schemas and channels live in the first chunk.
+        self.flush()?;
+        Ok(())
+    }
+
+    fn add_channel(&mut self, i: usize) -> Result<(), WriterError> {
+        let def = self.streams[i].clone();
+        let text = ros2::schema_text(&def.ros_type).map_err(|source| WriterError::Schema { device: self.device.clone(), source })?;
+        let f = self.file.as_mut().expect("file open");
+        let schema = f.writer.add_schema(&ros2::schema_name(&def.ros_type), "ros2msg", text.as_bytes());
+        let schema = match schema {
+            Ok(id) => id,
+            Err(e) => {
+                let path = f.path.clone();
+                return Err(self.mcap_err(&path, e));
+            }
+        };
+        let meta = BTreeMap::from([("offered_qos_profiles".to_string(), ros2::qos_yaml(def.qos))]);
+        let f = self.file.as_mut().expect("file open");
+        match f.writer.add_channel(schema, &def.topic, "cdr", &meta) {
+            Ok(id) => {
+                f.channel_ids.push(id);
+                Ok(())
+            }
+            Err(e) => {
+                let path = f.path.clone();
+                Err(self.mcap_err(&path, e))
+            }
+        }
+    }
+
+    /// Declares a stream after creation (a device that reports its streams late).
+    pub fn declare(&mut self, def: StreamDef) -> Result<(), WriterError> {
+        if self.index.contains_key(&def.topic) {
+            return Ok(());
+        }
+        self.index.insert(def.topic.clone(), self.streams.len());
+        self.streams.push(def);
+        self.stats.push(StreamStats::default());
+        self.add_channel(self.streams.len() - 1)
+    }
+
+    fn write_tf_static(&mut self, log_ns: u64) -> Result<(), WriterError> {
+        let topic = "/tf_static";
+        if !self.index.contains_key(topic) {
+            self.declare(StreamDef::new(topic, "tf2_msgs/msg/TFMessage", Qos::Latched))?;
+        }
+        let buf = encode::tf_message(std::mem::take(&mut self.buf), log_ns as i64, &self.tf_static);
+        let r = self.write_encoded_inner(topic, 0, log_ns, &buf, false);
+        self.buf = buf;
+        r
+    }
+
+    /// Writes one sample; its payload is encoded as the stream's ROS type.
+    pub fn write(&mut self, sample: &Sample) -> Result<(), WriterError> {
+        let topic = sample.stream.as_str();
+        if !self.index.contains_key(topic) {
+            let qos = match sample.payload {
+                Payload::Image(_) => Qos::SensorData,
+                _ => Qos::Reliable,
+            };
+            self.declare(StreamDef::new(topic, encode::ros_type(&sample.payload), qos))?;
+        }
+        let buf = encode::encode_payload(std::mem::take(&mut self.buf), sample.stamp_ns, &sample.frame_id, &sample.payload);
+        let r = self.write_encoded(topic, sample.seq, sample.host_time.real_ns, &buf);
+        self.buf = buf;
+        r
+    }
+
+    /// Writes a `sensor_msgs/CameraInfo` for an image stream.
+    pub fn write_camera_info(
+        &mut self,
+        topic: &str,
+        seq: u64,
+        log_ns: u64,
+        stamp_ns: i64,
+        frame_id: &str,
+        k: &Intrinsics,
+    ) -> Result<(), WriterError> {
+        if !self.index.contains_key(topic) {
+            self.declare(StreamDef::new(topic, "sensor_msgs/msg/CameraInfo", Qos::SensorData))?;
+        }
+        let buf = encode::camera_info(std::mem::take(&mut self.buf), stamp_ns, frame_id, k);
+        let r = self.write_encoded(topic, seq, log_ns, &buf);
+        self.buf = buf;
+        r
+    }
+
+    /// Writes an already CDR-encoded message on a declared stream.
+    pub fn write_encoded(&mut self, topic: &str, seq: u64, log_ns: u64, data: &[u8]) -> Result<(), WriterError> {
+        self.write_encoded_inner(topic, seq, log_ns, data, true)
+    }
+
+    fn write_encoded_inner(&mut self, topic: &str, seq: u64, log_ns: u64, data: &[u8], count: bool) -> Result<(), WriterError> {
+        let Some(&i) = self.index.get(topic) else {
+            return Err(WriterError::UnknownStream { device: self.device.clone(), topic: topic.into() });
+        };
+        if count {
+            self.maybe_split(log_ns)?;
+        }
+        let f = self.file.as_mut().expect("file open");
+        let header = mcap::records::MessageHeader {
+            channel_id: f.channel_ids[i],
+            sequence: seq as u32,
+            log_time: log_ns,
+            publish_time: log_ns,
+        };
+        if let Err(e) = f.writer.write_to_known_channel(&header, data) {
+            let path = f.path.clone();
+            return Err(self.mcap_err(&path, e));
+        }
+        f.bytes += data.len() as u64 + 31; // record overhead: opcode, length, header fields
+        f.first_log_ns.get_or_insert(log_ns);
+        self.unflushed = true;
+        if count {
+            let s = &mut self.stats[i];
+            if let Some(last) = s.last_seq {
+                if seq > last + 1 {
+                    s.source_drops += seq - last - 1;
+                }
+            }
+            s.last_seq = Some(seq);
+            s.messages += 1;
+            s.bytes += data.len() as u64;
+            s.first_log_ns.get_or_insert(log_ns);
+            s.last_log_ns = Some(log_ns);
+        }
+        if self.last_flush_log_ns == 0 {
+            self.last_flush_log_ns = log_ns;
+        }
+        let interval = self.opts.flush_interval_ms;
+        if log_ns.saturating_sub(self.last_flush_log_ns) >= interval * 1_000_000 {
+            self.last_flush_log_ns = log_ns;
+            self.flush()?;
+        } else {
+            self.tick()?;
+        }
+        Ok(())
+    }
+
+    /// Flushes and syncs on the wall-clock schedule; call it when idle too (the daemon's writer
+    /// threads call it on every receive timeout), so a quiet stream is still on disk.
+    pub fn tick(&mut self) -> Result<(), WriterError> {
+        if self.unflushed && self.last_flush_wall.elapsed() >= Duration::from_millis(self.opts.flush_interval_ms) {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    /// Closes the current chunk, writes it out and, on the fsync schedule, syncs the file.
+    pub fn flush(&mut self) -> Result<(), WriterError> {
+        let f = self.file.as_mut().expect("file open");
+        if let Err(e) = f.writer.flush() {
+            let path = f.path.clone();
+            return Err(self.mcap_err(&path, e));
+        }
+        self.unflushed = false;
+        self.last_flush_wall = Instant::now();
+        if self.last_sync_wall.elapsed() >= Duration::from_millis(self.opts.fsync_interval_ms) {
+            let f = self.file.as_mut().expect("file open");
+            if let Err(e) = f.sync_handle.sync_data() {
+                let path = f.path.clone();
+                return Err(self.io_err(&path, e));
+            }
+            self.last_sync_wall = Instant::now();
+        }
+        Ok(())
+    }
+
+    fn maybe_split(&mut self, log_ns: u64) -> Result<(), WriterError> {
+        let f = self.file.as_ref().expect("file open");
+        let by_size = self.opts.split.max_bytes.is_some_and(|m| f.bytes >= m);
+        let by_time = match (self.opts.split.max_seconds, f.first_log_ns) {
+            (Some(s), Some(first)) => log_ns.saturating_sub(first) as f64 >= s * 1e9,
+            _ => false,
+        };
+        if by_size || by_time {
+            self.split(log_ns)?;
+        }
+        Ok(())
+    }
+
+    /// Finishes the current file and continues in the next (`<device>-NNNN.mcap`); the first
+    /// file is renamed to `-0000` at the first split so the numbering covers every file.
+    pub fn split(&mut self, log_ns: u64) -> Result<PathBuf, WriterError> {
+        self.finish_file()?;
+        if self.files.len() == 1 {
+            let old = self.dir.join(&self.files[0]);
+            let name = format!("{}-0000.mcap", self.device);
+            let new = self.dir.join(&name);
+            std::fs::rename(&old, &new).map_err(|e| self.io_err(&old, e))?;
+            self.files[0] = name;
+        }
+        let name = format!("{}-{:04}.mcap", self.device, self.files.len());
+        self.open_file(&name, Some(log_ns))?;
+        Ok(self.dir.join(name))
+    }
+
+    fn finish_file(&mut self) -> Result<(), WriterError> {
+        if let Some(mut f) = self.file.take() {
+            if let Err(e) = f.writer.finish() {
+                return Err(self.mcap_err(&f.path, e));
+            }
+            let path = f.path.clone();
+            // Dropping the writer after finish() writes nothing more; sync what it wrote.
+            drop(f.writer);
+            f.sync_handle.sync_all().map_err(|e| self.io_err(&path, e))?;
+        }
+        Ok(())
+    }
+
+    /// Finishes the last file (summary, indexes, footer) and returns what was written.
+    pub fn finish(mut self) -> Result<DeviceSummary, WriterError> {
+        self.finish_file()?;
+        let streams = self.streams.iter().map(|s| s.topic.clone()).zip(self.stats.iter().cloned()).collect();
+        Ok(DeviceSummary { device: self.device.clone(), files: std::mem::take(&mut self.files), streams })
+    }
+
+    pub fn stats(&self, topic: &str) -> Option<&StreamStats> {
+        self.index.get(topic).map(|&i| &self.stats[i])
+    }
+
+    /// Files written so far (names relative to the session folder).
+    pub fn files(&self) -> &[String] {
+        &self.files
+    }
+}
+
+/// What a device wrote, for the manifest.
+#[derive(Debug, Clone)]
+pub struct DeviceSummary {
+    pub device: String,
+    pub files: Vec<String>,
+    pub streams: BTreeMap<String, StreamStats>,
+}
