@@ -9,3 +9,5 @@ pub mod sample;
 pub mod sim;
 pub mod session;
 pub mod timefmt;
+pub mod geodesy;
+pub mod timesync;

@@ -105,6 +105,18 @@ impl VineyardLayout {
         (gx, gy)
     }
 
+    /// Hessian (d2z/dx2, d2z/dxdy, d2z/dy2) of the ground at (x, y).
+    pub fn ground_hessian(&self, x: f64, y: f64) -> (f64, f64, f64) {
+        let (mut hxx, mut hxy, mut hyy) = (0.0, 0.0, 0.0);
+        for u in &self.relief {
+            let s = -u.amplitude * (u.kx * x + u.ky * y + u.phase).sin();
+            hxx += s * u.kx * u.kx;
+            hxy += s * u.kx * u.ky;
+            hyy += s * u.ky * u.ky;
+        }
+        (hxx, hxy, hyy)
+    }
+
     /// y of row `i`'s centre line.
     pub fn row_y(&self, i: usize) -> f64 {
         i as f64 * self.row_spacing
