@@ -3,4 +3,5 @@
 
 pub mod layout;
 pub mod rng;
+pub mod sensors;
 pub mod trajectory;
