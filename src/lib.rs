@@ -11,3 +11,4 @@ pub mod session;
 pub mod timefmt;
 pub mod geodesy;
 pub mod timesync;
+pub mod config;

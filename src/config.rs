@@ -1,0 +1,237 @@
+//! The box configuration (`config/*.toml`): devices, their mounting in the sensor-box frame
+//! `sb`, recording options. Every table rejects unknown keys, so a typo is an error that names
+//! the file, the line and the key rather than a setting silently ignored.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::geom::{Pose, Quat, Vec3};
+use crate::session::writer::{Compression, SplitPolicy, WriterOptions};
+
+/// The simulated box, built in so `sensorbox sim` and `demo` run anywhere.
+pub const SIM_CONFIG: &str = include_str!("../config/sim.toml");
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct BoxConfig {
+    /// Where sessions are created (the daemon's `--data-root` overrides it).
+    #[serde(default = "default_data_root")]
+    pub data_root: PathBuf,
+    #[serde(default)]
+    pub recording: RecordingConfig,
+    #[serde(default)]
+    pub sim: SimConfig,
+    #[serde(rename = "device", default)]
+    pub devices: Vec<DeviceConfig>,
+}
+
+fn default_data_root() -> PathBuf {
+    PathBuf::from("/var/lib/sensorbox")
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct RecordingConfig {
+    /// Chunk size, flush and fsync cadence (see `WriterOptions`).
+    pub chunk_bytes: u64,
+    pub flush_interval_ms: u64,
+    pub fsync_interval_ms: u64,
+    pub split: SplitPolicy,
+}
+
+impl Default for RecordingConfig {
+    fn default() -> Self {
+        let w = WriterOptions::default();
+        RecordingConfig { chunk_bytes: w.chunk_bytes, flush_interval_ms: w.flush_interval_ms, fsync_interval_ms: w.fsync_interval_ms, split: w.split }
+    }
+}
+
+impl RecordingConfig {
+    pub fn writer_options(&self, compression: Compression) -> WriterOptions {
+        WriterOptions {
+            compression,
+            chunk_bytes: self.chunk_bytes,
+            flush_interval_ms: self.flush_interval_ms,
+            fsync_interval_ms: self.fsync_interval_ms,
+            split: self.split,
+        }
+    }
+}
+
+/// Camera resolution and rate of the simulated D435s.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum SimProfile {
+    /// 848x480 at 30 fps for colour, depth and both IR streams, as the box records.
+    Full,
+    /// 424x240 at 15 fps: quick runs.
+    #[default]
+    Small,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimConfig {
+    pub profile: SimProfile,
+    pub seed: u64,
+    /// Cruise speed, m/s (the paper's robot: about 0.5-1 m/s).
+    pub speed: f64,
+    /// Distance to the RTK base station, km (adds 1 ppm of it to the fixed error).
+    pub rtk_baseline_km: f64,
+    /// Probability that a camera frame is dropped at the source.
+    pub frame_drop_probability: f64,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        SimConfig { profile: SimProfile::Small, seed: 1, speed: 0.8, rtk_baseline_km: 2.0, frame_drop_probability: 0.002 }
+    }
+}
+
+/// Device kinds. Real kinds need their drivers (one issue each); `sim-*` kinds are the
+/// simulator's models of the same devices.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DeviceKind {
+    D435,
+    T265,
+    Mti300,
+    ZedF9p,
+    SimD435,
+    SimT265,
+    SimMti300,
+    SimZedF9p,
+    SimGroundTruth,
+}
+
+impl DeviceKind {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            DeviceKind::D435 => "d435",
+            DeviceKind::T265 => "t265",
+            DeviceKind::Mti300 => "mti300",
+            DeviceKind::ZedF9p => "zed-f9p",
+            DeviceKind::SimD435 => "sim-d435",
+            DeviceKind::SimT265 => "sim-t265",
+            DeviceKind::SimMti300 => "sim-mti300",
+            DeviceKind::SimZedF9p => "sim-zed-f9p",
+            DeviceKind::SimGroundTruth => "sim-ground-truth",
+        }
+    }
+}
+
+/// Mounting of a device's reference frame in `sb`: translation (m) and roll, pitch, yaw (deg,
+/// Z-Y-X), the form a person measures on the box.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct Mount {
+    #[serde(default)]
+    pub translation: [f64; 3],
+    #[serde(default)]
+    pub rpy_deg: [f64; 3],
+}
+
+impl Mount {
+    pub fn pose(&self) -> Pose {
+        let [r, p, y] = self.rpy_deg;
+        Pose::new(Vec3::from_array(self.translation), Quat::from_euler(r.to_radians(), p.to_radians(), y.to_radians()))
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct DeviceConfig {
+    /// Name: the MCAP file stem and the topic prefix of cameras (`cam_front`).
+    pub name: String,
+    pub kind: DeviceKind,
+    #[serde(default)]
+    pub mount: Mount,
+    #[serde(default)]
+    pub compression: Compression,
+    /// Serial number (cameras), to open the right one.
+    #[serde(default)]
+    pub serial: Option<String>,
+    /// Serial port (IMU, GNSS).
+    #[serde(default)]
+    pub port: Option<String>,
+    #[serde(default)]
+    pub baud: Option<u32>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("{path}: cannot read the configuration: {source}")]
+    Read { path: PathBuf, source: std::io::Error },
+    #[error("{path}: {message}")]
+    Invalid { path: PathBuf, message: String },
+}
+
+impl BoxConfig {
+    pub fn parse(text: &str, path: &Path) -> Result<BoxConfig, ConfigError> {
+        let cfg: BoxConfig = toml::from_str(text).map_err(|e| ConfigError::Invalid { path: path.into(), message: e.to_string() })?;
+        cfg.validate().map_err(|message| ConfigError::Invalid { path: path.into(), message })?;
+        Ok(cfg)
+    }
+
+    pub fn load(path: &Path) -> Result<BoxConfig, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.into(), source })?;
+        BoxConfig::parse(&text, path)
+    }
+
+    /// The built-in simulated box.
+    pub fn simulated() -> BoxConfig {
+        BoxConfig::parse(SIM_CONFIG, Path::new("config/sim.toml (built in)")).expect("the built-in config is valid")
+    }
+
+    fn validate(&self) -> Result<(), String> {
+        let mut seen = std::collections::BTreeSet::new();
+        for (i, d) in self.devices.iter().enumerate() {
+            if d.name.is_empty() || !d.name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-') {
+                return Err(format!("device[{i}].name = {:?}: use letters, digits, '_' or '-' (it names files and topics)", d.name));
+            }
+            if !seen.insert(d.name.clone()) {
+                return Err(format!("device[{i}].name = {:?} is used twice", d.name));
+            }
+        }
+        if self.recording.flush_interval_ms == 0 || self.recording.flush_interval_ms > 1000 {
+            return Err(format!(
+                "recording.flush_interval_ms = {}: must be 1..=1000 (a killed writer loses up to this much of a slow stream)",
+                self.recording.flush_interval_ms
+            ));
+        }
+        if !(0.0..=0.5).contains(&self.sim.frame_drop_probability) {
+            return Err(format!("sim.frame_drop_probability = {}: must be within 0..=0.5", self.sim.frame_drop_probability));
+        }
+        if !(0.05..=3.0).contains(&self.sim.speed) {
+            return Err(format!("sim.speed = {}: must be within 0.05..=3.0 m/s", self.sim.speed));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn builtin_sim_config_parses() {
+        let c = BoxConfig::simulated();
+        assert_eq!(c.devices.iter().filter(|d| d.kind == DeviceKind::SimD435).count(), 3);
+    }
+
+    #[test]
+    fn unknown_key_names_file_and_key() {
+        let text = SIM_CONFIG.replace("chunk_bytes = ", "chunk_byts = ");
+        let e = BoxConfig::parse(&text, Path::new("x.toml")).unwrap_err().to_string();
+        assert!(e.starts_with("x.toml: "), "{e}");
+        assert!(e.contains("chunk_byts"), "{e}");
+    }
+
+    #[test]
+    fn duplicate_device_names_are_refused() {
+        let text = "[[device]]\nname = \"a\"\nkind = \"sim-t265\"\n[[device]]\nname = \"a\"\nkind = \"sim-mti300\"\n";
+        let e = BoxConfig::parse(text, Path::new("y.toml")).unwrap_err().to_string();
+        assert!(e.contains("used twice"), "{e}");
+    }
+}
