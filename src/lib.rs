@@ -6,4 +6,5 @@
 
 pub mod geom;
 pub mod sample;
+pub mod session;
 pub mod sim;

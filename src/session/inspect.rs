@@ -1,0 +1,1321 @@
+//! Sequential reading of MCAP files that works on finished AND unfinished (crashed, truncated) files.
+//!
+//! Nothing here needs the summary section: files are read front to back with the sans-io
+//! [`mcap::sans_io::LinearReader`], chunks are taken whole and decoded by a second `LinearReader`
+//! that validates the chunk CRC before any record of the chunk is used. Reading stops at the first
+//! record that cannot be framed (a writer killed mid-chunk leaves a chunk whose length is the
+//! placeholder `u64::MAX`); everything before it is kept and the rest is described in a [`Loss`].
+//!
+//! [`scan_file`] is the building block (a visitor gets every schema, channel, message,
+//! attachment, metadata and private record); [`inspect_files`] builds the per-stream report that
+//! `sensorbox info` prints, and `recover` re-writes what a scan delivers.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::fmt::Write as _;
+use std::fs::File;
+use std::io::{self, BufReader, Read, Seek, SeekFrom};
+use std::path::{Path, PathBuf};
+
+use mcap::records::{self, op, Record};
+use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
+use mcap::McapError;
+use serde::Serialize;
+
+/// Largest uncompressed chunk accepted (as `mcap recover` of the Rust CLI): a bigger declared size
+/// is treated as corruption rather than allocated.
+pub const MAX_CHUNK_UNCOMPRESSED: u64 = 1 << 30;
+
+/// Read requests above this size are checked against the record's declared length and the bytes
+/// left in the file before anything is buffered, so a corrupt length cannot make us allocate it.
+const BIG_READ: usize = 16 << 20;
+
+const OPCODE_LEN_SIZE: u64 = 9;
+/// Footer record on disk: opcode + length + summary_start + summary_offset_start + summary_crc.
+const FOOTER_RECORD_LEN: u64 = OPCODE_LEN_SIZE + 8 + 8 + 4;
+
+/// Errors reading MCAP files. Each names the file (or directory) concerned.
+#[derive(Debug, thiserror::Error)]
+pub enum InspectError {
+    #[error("{}: empty file (0 bytes), not an MCAP file", .path.display())]
+    Empty { path: PathBuf },
+    #[error("{}: not an MCAP file: {detail}", .path.display())]
+    NotMcap { path: PathBuf, detail: String },
+    #[error("{}: {what}: {source}", .path.display())]
+    Io {
+        path: PathBuf,
+        what: &'static str,
+        #[source]
+        source: io::Error,
+    },
+    #[error("session directory {} does not exist", .path.display())]
+    NoSuchDir { path: PathBuf },
+    #[error("{} is not a directory", .path.display())]
+    NotADir { path: PathBuf },
+    #[error("no .mcap file in {}", .path.display())]
+    NoMcapFiles { path: PathBuf },
+    #[error("no MCAP file given")]
+    NoFiles,
+}
+
+fn io_err<'a>(path: &'a Path, what: &'static str) -> impl FnOnce(io::Error) -> InspectError + 'a {
+    move |source| InspectError::Io { path: path.to_path_buf(), what, source }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Scanning
+// ---------------------------------------------------------------------------------------------
+
+/// A schema as read from the file.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SchemaInfo {
+    pub id: u16,
+    pub name: String,
+    pub encoding: String,
+    pub data: Vec<u8>,
+}
+
+/// A channel as read from the file, with its schema's name and encoding resolved.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ChannelInfo {
+    pub id: u16,
+    pub topic: String,
+    pub message_encoding: String,
+    pub metadata: BTreeMap<String, String>,
+    /// 0 when the channel has no schema.
+    pub schema_id: u16,
+    /// Empty when the channel has no schema.
+    pub schema_name: String,
+    pub schema_encoding: String,
+}
+
+/// Returned by a [`ScanVisitor`] method to stop the scan (the visitor keeps its own error).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Stop;
+
+/// Receives the content of a file during [`scan_file`], in file order. Records of a chunk are only
+/// delivered once the whole chunk decoded and its CRC (when set) matched. Schemas and channels are
+/// delivered the first time their id is seen in the data section; summary-section copies are not.
+pub trait ScanVisitor {
+    fn header(&mut self, _header: &records::Header) -> Result<(), Stop> {
+        Ok(())
+    }
+    fn schema(&mut self, _schema: &SchemaInfo) -> Result<(), Stop> {
+        Ok(())
+    }
+    fn channel(&mut self, _channel: &ChannelInfo) -> Result<(), Stop> {
+        Ok(())
+    }
+    /// A chunk that decoded completely starts; its records follow, then [`Self::chunk_end`].
+    fn chunk_start(&mut self, _offset: u64, _header: &records::ChunkHeader) -> Result<(), Stop> {
+        Ok(())
+    }
+    fn chunk_end(&mut self) -> Result<(), Stop> {
+        Ok(())
+    }
+    fn message(
+        &mut self,
+        _channel: &ChannelInfo,
+        _header: &records::MessageHeader,
+        _data: &[u8],
+    ) -> Result<(), Stop> {
+        Ok(())
+    }
+    fn attachment(&mut self, _attachment: &mcap::Attachment<'_>) -> Result<(), Stop> {
+        Ok(())
+    }
+    fn metadata(&mut self, _metadata: &records::Metadata) -> Result<(), Stop> {
+        Ok(())
+    }
+    /// A private record (opcode >= 0x80), inside a chunk or not.
+    fn private_record(&mut self, _opcode: u8, _data: &[u8], _in_chunk: bool) -> Result<(), Stop> {
+        Ok(())
+    }
+}
+
+/// A visitor that ignores everything (for a scan that only wants the [`FileScan`] totals).
+pub struct NoVisitor;
+impl ScanVisitor for NoVisitor {}
+
+/// A complete chunk whose content had to be discarded.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct BadChunk {
+    /// Offset of the chunk record in the file.
+    pub offset: u64,
+    /// Size of the chunk record on disk (opcode and length included).
+    pub bytes: u64,
+    /// Messages counted in the chunk before the problem was found (a lower bound when decoding
+    /// failed part way, exact when the CRC failed).
+    pub messages_lost: u64,
+    /// What is wrong with it.
+    pub reason: String,
+}
+
+/// A record that was framed correctly but skipped (malformed content, or refers to an unknown id).
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct SkippedRecord {
+    /// Offset of the record (of its chunk, for a record inside a chunk).
+    pub offset: u64,
+    /// Opcode of the record.
+    pub opcode: u8,
+    /// Why it was skipped.
+    pub reason: String,
+}
+
+/// What could not be read from a file. Present for every unfinished file, and for a finished one
+/// that has damaged content.
+#[derive(Debug, Clone, Serialize, PartialEq, Default)]
+pub struct Loss {
+    /// Offset where sequential reading stopped: the end of the last complete record.
+    pub stopped_at: u64,
+    /// Bytes from `stopped_at` to the end of the file that could not be read.
+    pub unread_bytes: u64,
+    /// Why reading stopped there, e.g. "chunk at offset N has placeholder length: writer did not
+    /// finish it".
+    pub reason: String,
+    /// Complete chunks whose content was discarded (CRC mismatch, decompression failure, ...).
+    pub bad_chunks: Vec<BadChunk>,
+    /// Records skipped one by one.
+    pub skipped_records: Vec<SkippedRecord>,
+    /// Messages known to be lost: those counted in bad chunks plus messages on channels whose
+    /// Channel record was never read. Messages in the unread tail are not counted (unknown).
+    pub messages_lost: u64,
+}
+
+impl Loss {
+    /// True when some bytes or records of the file could not be kept.
+    pub fn lost_anything(&self) -> bool {
+        self.unread_bytes > 0
+            || !self.bad_chunks.is_empty()
+            || !self.skipped_records.is_empty()
+            || self.messages_lost > 0
+    }
+}
+
+/// Totals of one file scan.
+#[derive(Debug, Clone, Default)]
+pub struct FileScan {
+    pub path: PathBuf,
+    /// Size on disk.
+    pub bytes: u64,
+    /// The file ends with a footer record and the end magic.
+    pub finished: bool,
+    pub header: Option<records::Header>,
+    /// Messages delivered (bad chunks excluded).
+    pub messages: u64,
+    /// Complete chunks read (bad ones included).
+    pub chunks: u64,
+    /// Chunk compression names ("" = none) and how many chunks used each.
+    pub chunk_compression: BTreeMap<String, u64>,
+    pub schemas: BTreeMap<u16, SchemaInfo>,
+    pub channels: BTreeMap<u16, ChannelInfo>,
+    /// Attachment names, in file order.
+    pub attachments: Vec<String>,
+    /// Metadata record names, in file order.
+    pub metadata: Vec<String>,
+    /// Statistics record from the summary, when the file has one.
+    pub statistics: Option<records::Statistics>,
+    /// True when at least one message has a non-zero `sequence` (rosbag2 writes 0 always).
+    pub sequences_set: bool,
+    /// Set when the visitor returned [`Stop`]: the scan is incomplete and `loss` is not computed.
+    pub stopped_by_visitor: bool,
+    pub loss: Option<Loss>,
+}
+
+fn opcode_name(opcode: u8) -> &'static str {
+    match opcode {
+        op::HEADER => "header",
+        op::FOOTER => "footer",
+        op::SCHEMA => "schema",
+        op::CHANNEL => "channel",
+        op::MESSAGE => "message",
+        op::CHUNK => "chunk",
+        op::MESSAGE_INDEX => "message index",
+        op::CHUNK_INDEX => "chunk index",
+        op::ATTACHMENT => "attachment",
+        op::ATTACHMENT_INDEX => "attachment index",
+        op::STATISTICS => "statistics",
+        op::METADATA => "metadata",
+        op::METADATA_INDEX => "metadata index",
+        op::SUMMARY_OFFSET => "summary offset",
+        op::DATA_END => "data end",
+        o if o >= 0x80 => "private",
+        _ => "unknown",
+    }
+}
+
+/// Reads `buf.len()` bytes at `offset`, or fewer at end of file. Returns how many were read.
+fn read_at(file: &mut File, offset: u64, buf: &mut [u8]) -> io::Result<usize> {
+    file.seek(SeekFrom::Start(offset))?;
+    let mut got = 0;
+    while got < buf.len() {
+        match file.read(&mut buf[got..]) {
+            Ok(0) => break,
+            Ok(n) => got += n,
+            Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(got)
+}
+
+/// Returns the footer when the file ends with a footer record followed by the end magic (a
+/// finished file), None otherwise. Cheap: reads the last 37 bytes.
+pub fn tail_footer(path: &Path) -> Result<Option<records::Footer>, InspectError> {
+    let mut file = File::open(path).map_err(io_err(path, "cannot open"))?;
+    let len = file.metadata().map_err(io_err(path, "cannot stat"))?.len();
+    let tail_len = FOOTER_RECORD_LEN + mcap::MAGIC.len() as u64;
+    if len < mcap::MAGIC.len() as u64 + tail_len {
+        return Ok(None);
+    }
+    let mut tail = [0u8; 37];
+    let got = read_at(&mut file, len - tail_len, &mut tail).map_err(io_err(path, "cannot read"))?;
+    if got != tail.len() || &tail[29..] != mcap::MAGIC || tail[0] != op::FOOTER {
+        return Ok(None);
+    }
+    if u64::from_le_bytes(tail[1..9].try_into().expect("8 bytes")) != 20 {
+        return Ok(None);
+    }
+    match mcap::parse_record(op::FOOTER, &tail[9..29]) {
+        Ok(Record::Footer(footer)) => Ok(Some(footer)),
+        _ => Ok(None),
+    }
+}
+
+/// One decoded chunk: its records, copied into one arena, in order.
+struct ChunkRecords {
+    header: records::ChunkHeader,
+    arena: Vec<u8>,
+    records: Vec<(u8, std::ops::Range<usize>)>,
+}
+
+/// Decodes the body of a chunk record completely (decompression, CRC, record framing) before any
+/// of its records is used. On failure returns the reason and how many messages were counted.
+fn decode_chunk(body: &[u8], validate_crc: bool) -> Result<ChunkRecords, (String, u64)> {
+    let header = match mcap::parse_record(op::CHUNK, body) {
+        Ok(Record::Chunk { header, .. }) => header,
+        Ok(_) => unreachable!("parse_record(CHUNK) returns a chunk"),
+        Err(e) => return Err((format!("malformed chunk header: {e}"), 0)),
+    };
+    if header.uncompressed_size > MAX_CHUNK_UNCOMPRESSED {
+        return Err((
+            format!(
+                "chunk declares {} uncompressed bytes, more than the {} byte limit",
+                header.uncompressed_size, MAX_CHUNK_UNCOMPRESSED
+            ),
+            0,
+        ));
+    }
+    if header.compression.is_empty() && header.uncompressed_size != header.compressed_size {
+        return Err((
+            format!(
+                "uncompressed chunk declares {} uncompressed but {} stored bytes",
+                header.uncompressed_size, header.compressed_size
+            ),
+            0,
+        ));
+    }
+    // A second sans-io reader, fed just this chunk record, does the decompression and checks the
+    // CRC of the whole chunk before yielding its first record (prevalidate).
+    let limit = usize::try_from(header.uncompressed_size.max(body.len() as u64)).unwrap_or(usize::MAX);
+    let mut reader = LinearReader::new_with_options(
+        LinearReaderOptions::default()
+            .with_skip_start_magic(true)
+            .with_skip_end_magic(true)
+            .with_prevalidate_chunk_crcs(validate_crc)
+            .with_record_length_limit(limit.max(64)),
+    );
+    let mut prefix = [0u8; OPCODE_LEN_SIZE as usize];
+    prefix[0] = op::CHUNK;
+    prefix[1..].copy_from_slice(&(body.len() as u64).to_le_bytes());
+    let total = prefix.len() + body.len();
+    let mut fed = 0usize;
+    let mut arena = Vec::with_capacity(usize::try_from(header.uncompressed_size).unwrap_or(0));
+    let mut recs = Vec::new();
+    let mut messages = 0u64;
+    while let Some(event) = reader.next_event() {
+        match event {
+            Ok(LinearReadEvent::ReadRequest(want)) => {
+                if fed == total {
+                    reader.notify_read(0);
+                    continue;
+                }
+                let n = want.min(total - fed);
+                let dst = reader.insert(n);
+                let mut done = 0;
+                while done < n {
+                    let pos = fed + done;
+                    let src = if pos < prefix.len() {
+                        &prefix[pos..]
+                    } else {
+                        &body[pos - prefix.len()..]
+                    };
+                    let k = src.len().min(n - done);
+                    dst[done..done + k].copy_from_slice(&src[..k]);
+                    done += k;
+                }
+                fed += n;
+                reader.notify_read(n);
+            }
+            Ok(LinearReadEvent::Record { opcode, data }) => {
+                if opcode == op::MESSAGE {
+                    messages += 1;
+                }
+                let start = arena.len();
+                arena.extend_from_slice(data);
+                recs.push((opcode, start..arena.len()));
+            }
+            Err(McapError::UnexpectedEof) => {
+                return Err(("chunk records overrun the chunk (truncated record inside)".into(), messages))
+            }
+            Err(e @ McapError::BadChunkCrc { .. }) => {
+                // Count what the damaged chunk held, to report it as lost.
+                let counted = match decode_chunk(body, false) {
+                    Ok(c) => c.records.iter().filter(|r| r.0 == op::MESSAGE).count() as u64,
+                    Err((_, n)) => n,
+                };
+                return Err((e.to_string(), counted));
+            }
+            Err(e) => return Err((e.to_string(), messages)),
+        }
+    }
+    Ok(ChunkRecords { header, arena, records: recs })
+}
+
+/// Checks what `parse_record` would slice for an attachment, which it does not check itself.
+fn attachment_body_ok(body: &[u8]) -> bool {
+    let rd_u32 = |at: usize| -> Option<usize> {
+        Some(u32::from_le_bytes(body.get(at..at + 4)?.try_into().ok()?) as usize)
+    };
+    let Some(name_len) = rd_u32(16) else { return false };
+    let Some(media_at) = 20usize.checked_add(name_len) else { return false };
+    let Some(media_len) = rd_u32(media_at) else { return false };
+    let Some(header_len) = media_at.checked_add(4 + media_len + 8) else { return false };
+    body.len() >= header_len + 4
+}
+
+struct Scanner<'v, V: ScanVisitor> {
+    visitor: &'v mut V,
+    scan: FileScan,
+    loss: Loss,
+    in_summary: bool,
+}
+
+impl<V: ScanVisitor> Scanner<'_, V> {
+    fn skip(&mut self, offset: u64, opcode: u8, reason: String) {
+        tracing::warn!(path = %self.scan.path.display(), offset, opcode, %reason, "record skipped");
+        self.loss.skipped_records.push(SkippedRecord { offset, opcode, reason });
+    }
+
+    fn add_schema(&mut self, offset: u64, header: records::SchemaHeader, data: &[u8]) -> Result<(), Stop> {
+        if header.id == 0 {
+            self.skip(offset, op::SCHEMA, "schema with id 0 (reserved for no schema)".into());
+            return Ok(());
+        }
+        let info = SchemaInfo { id: header.id, name: header.name, encoding: header.encoding, data: data.to_vec() };
+        match self.scan.schemas.get(&info.id) {
+            Some(existing) if *existing == info => Ok(()),
+            Some(_) => {
+                self.skip(offset, op::SCHEMA, format!("schema id {} redefined with other content; first kept", info.id));
+                Ok(())
+            }
+            None => {
+                self.visitor.schema(&info)?;
+                self.scan.schemas.insert(info.id, info);
+                Ok(())
+            }
+        }
+    }
+
+    fn add_channel(&mut self, offset: u64, ch: records::Channel) -> Result<(), Stop> {
+        let (schema_name, schema_encoding) = if ch.schema_id == 0 {
+            (String::new(), String::new())
+        } else if let Some(s) = self.scan.schemas.get(&ch.schema_id) {
+            (s.name.clone(), s.encoding.clone())
+        } else {
+            self.skip(offset, op::CHANNEL, format!("channel {} ({}) refers to unknown schema {}", ch.id, ch.topic, ch.schema_id));
+            return Ok(());
+        };
+        let info = ChannelInfo {
+            id: ch.id,
+            topic: ch.topic,
+            message_encoding: ch.message_encoding,
+            metadata: ch.metadata,
+            schema_id: ch.schema_id,
+            schema_name,
+            schema_encoding,
+        };
+        match self.scan.channels.get(&info.id) {
+            Some(existing) if *existing == info => Ok(()),
+            Some(_) => {
+                self.skip(offset, op::CHANNEL, format!("channel id {} redefined with other content; first kept", info.id));
+                Ok(())
+            }
+            None => {
+                self.visitor.channel(&info)?;
+                self.scan.channels.insert(info.id, info);
+                Ok(())
+            }
+        }
+    }
+
+    fn add_message(&mut self, offset: u64, header: records::MessageHeader, data: &[u8]) -> Result<(), Stop> {
+        let Some(channel) = self.scan.channels.get(&header.channel_id) else {
+            self.loss.messages_lost += 1;
+            // One note per channel id is enough.
+            let already = self.loss.skipped_records.iter().any(|s| {
+                s.opcode == op::MESSAGE && s.reason.starts_with(&format!("message(s) on channel {} ", header.channel_id))
+            });
+            if !already {
+                self.skip(offset, op::MESSAGE, format!("message(s) on channel {} that has no Channel record", header.channel_id));
+            }
+            return Ok(());
+        };
+        self.scan.messages += 1;
+        self.scan.sequences_set |= header.sequence != 0;
+        self.visitor.message(channel, &header, data)
+    }
+
+    /// Handles one complete top-level record.
+    fn record(&mut self, offset: u64, opcode: u8, body: &[u8]) -> Result<(), Stop> {
+        if opcode == op::CHUNK {
+            return self.chunk(offset, body);
+        }
+        if opcode == op::ATTACHMENT && !attachment_body_ok(body) {
+            self.skip(offset, opcode, "malformed attachment record".into());
+            return Ok(());
+        }
+        let record = match mcap::parse_record(opcode, body) {
+            Ok(r) => r,
+            Err(e) => {
+                self.skip(offset, opcode, format!("malformed {} record: {e}", opcode_name(opcode)));
+                return Ok(());
+            }
+        };
+        match record {
+            Record::Header(h) => {
+                if self.scan.header.is_none() {
+                    self.visitor.header(&h)?;
+                    self.scan.header = Some(h);
+                } else {
+                    self.skip(offset, opcode, "second header record".into());
+                }
+            }
+            Record::Schema { header, data } if !self.in_summary => self.add_schema(offset, header, &data)?,
+            Record::Channel(ch) if !self.in_summary => self.add_channel(offset, ch)?,
+            Record::Message { header, data } if !self.in_summary => self.add_message(offset, header, &data)?,
+            Record::Attachment { header, data, .. } if !self.in_summary => {
+                self.scan.attachments.push(header.name.clone());
+                self.visitor.attachment(&mcap::Attachment {
+                    log_time: header.log_time,
+                    create_time: header.create_time,
+                    name: header.name,
+                    media_type: header.media_type,
+                    data,
+                })?;
+            }
+            Record::Metadata(m) if !self.in_summary => {
+                self.scan.metadata.push(m.name.clone());
+                self.visitor.metadata(&m)?;
+            }
+            Record::Statistics(s) => self.scan.statistics = Some(s),
+            Record::DataEnd(_) => self.in_summary = true,
+            Record::Unknown { opcode, data } if opcode >= 0x80 && !self.in_summary => {
+                self.visitor.private_record(opcode, &data, false)?
+            }
+            Record::Unknown { opcode, .. } if opcode < 0x80 => {
+                self.skip(offset, opcode, format!("record with unknown opcode {opcode:#04x}"))
+            }
+            // Indexes, summary offsets, the footer and summary copies carry nothing to keep.
+            _ => {}
+        }
+        Ok(())
+    }
+
+    fn chunk(&mut self, offset: u64, body: &[u8]) -> Result<(), Stop> {
+        self.scan.chunks += 1;
+        let bytes = OPCODE_LEN_SIZE + body.len() as u64;
+        let decoded = match decode_chunk(body, true) {
+            Ok(d) => d,
+            Err((reason, messages_lost)) => {
+                tracing::warn!(path = %self.scan.path.display(), offset, %reason, messages_lost, "chunk discarded");
+                self.loss.messages_lost += messages_lost;
+                self.loss.bad_chunks.push(BadChunk { offset, bytes, messages_lost, reason });
+                return Ok(());
+            }
+        };
+        *self.scan.chunk_compression.entry(decoded.header.compression.clone()).or_insert(0) += 1;
+        self.visitor.chunk_start(offset, &decoded.header)?;
+        for (opcode, range) in &decoded.records {
+            let data = &decoded.arena[range.clone()];
+            let parsed = match *opcode {
+                op::SCHEMA | op::CHANNEL | op::MESSAGE => mcap::parse_record(*opcode, data),
+                o if o >= 0x80 => {
+                    self.visitor.private_record(o, data, true)?;
+                    continue;
+                }
+                o => {
+                    self.skip(offset, o, format!("{} record inside a chunk ignored", opcode_name(o)));
+                    continue;
+                }
+            };
+            match parsed {
+                Ok(Record::Schema { header, data }) => self.add_schema(offset, header, &data)?,
+                Ok(Record::Channel(ch)) => self.add_channel(offset, ch)?,
+                Ok(Record::Message { header, data }) => self.add_message(offset, header, &data)?,
+                Ok(_) => unreachable!("opcode checked above"),
+                Err(e) => {
+                    if *opcode == op::MESSAGE {
+                        self.loss.messages_lost += 1;
+                    }
+                    self.skip(offset, *opcode, format!("malformed {} record in chunk: {e}", opcode_name(*opcode)));
+                }
+            }
+        }
+        self.visitor.chunk_end()
+    }
+}
+
+/// Explains why the record at `offset` could not be read, looking at its bytes.
+fn explain_stop(file: &mut File, offset: u64, file_len: u64, err: Option<&McapError>) -> String {
+    let remaining = file_len.saturating_sub(offset);
+    let mut prefix = [0u8; 9];
+    let got = match read_at(file, offset, &mut prefix) {
+        Ok(n) => n,
+        Err(e) => return format!("cannot read the record at offset {offset}: {e}"),
+    };
+    if got < prefix.len() {
+        return format!(
+            "file ends {remaining} bytes into the opcode/length of a record at offset {offset}: truncated"
+        );
+    }
+    let opcode = prefix[0];
+    let len = u64::from_le_bytes(prefix[1..].try_into().expect("8 bytes"));
+    let name = opcode_name(opcode);
+    if opcode == op::CHUNK && len == u64::MAX {
+        return format!("chunk at offset {offset} has placeholder length: writer did not finish it");
+    }
+    let body_left = remaining - OPCODE_LEN_SIZE;
+    if len > body_left {
+        return format!(
+            "{name} record (opcode {opcode:#04x}) at offset {offset} declares {len} bytes but only {body_left} follow: file truncated"
+        );
+    }
+    match err {
+        Some(e) => format!("{name} record (opcode {opcode:#04x}) at offset {offset}: {e}"),
+        None => format!("{name} record (opcode {opcode:#04x}) at offset {offset} could not be read"),
+    }
+}
+
+/// Reads a file front to back, delivering its content to `visitor`. Works on finished and
+/// unfinished files; damage past the header is described in [`FileScan::loss`], not an error.
+///
+/// Errors: I/O, empty file, or no MCAP magic at the start.
+pub fn scan_file<V: ScanVisitor>(path: &Path, visitor: &mut V) -> Result<FileScan, InspectError> {
+    let mut file = File::open(path).map_err(io_err(path, "cannot open"))?;
+    let file_len = file.metadata().map_err(io_err(path, "cannot stat"))?.len();
+    if file_len == 0 {
+        return Err(InspectError::Empty { path: path.to_path_buf() });
+    }
+    let magic_len = mcap::MAGIC.len() as u64;
+    let mut magic = [0u8; 8];
+    let got = read_at(&mut file, 0, &mut magic).map_err(io_err(path, "cannot read"))?;
+    if magic[..got] != mcap::MAGIC[..got] {
+        return Err(InspectError::NotMcap {
+            path: path.to_path_buf(),
+            detail: format!("bad magic {:02x?} (expected {:02x?})", &magic[..got], mcap::MAGIC),
+        });
+    }
+    if got < magic.len() {
+        return Err(InspectError::NotMcap {
+            path: path.to_path_buf(),
+            detail: format!("only {file_len} bytes, truncated inside the 8-byte MCAP magic"),
+        });
+    }
+    let finished_footer = tail_footer(path)?;
+    let mut probe = File::open(path).map_err(io_err(path, "cannot open"))?;
+    let mut input = BufReader::with_capacity(1 << 20, file);
+    input.seek(SeekFrom::Start(0)).map_err(io_err(path, "cannot seek"))?;
+
+    let mut scanner = Scanner {
+        visitor,
+        scan: FileScan {
+            path: path.to_path_buf(),
+            bytes: file_len,
+            finished: finished_footer.is_some(),
+            ..Default::default()
+        },
+        loss: Loss::default(),
+        in_summary: false,
+    };
+    let mut reader = LinearReader::new_with_options(
+        LinearReaderOptions::default()
+            .with_skip_end_magic(true)
+            .with_emit_chunks(true)
+            .with_record_length_limit(usize::try_from(file_len).unwrap_or(usize::MAX)),
+    );
+    // Offset of the next record: the reader yields whole records (chunks too), so this is the
+    // magic plus the sum of the records yielded so far.
+    let mut offset = magic_len;
+    let mut fed = 0u64;
+    let mut stop_reason: Option<String> = None;
+    let mut footer_seen = false;
+    while let Some(event) = reader.next_event() {
+        match event {
+            Ok(LinearReadEvent::ReadRequest(want)) => {
+                if want > BIG_READ {
+                    let mut prefix = [0u8; 9];
+                    let n = read_at(&mut probe, offset, &mut prefix).map_err(io_err(path, "cannot read"))?;
+                    let declared = u64::from_le_bytes(prefix[1..].try_into().expect("8 bytes"));
+                    if n == 9 && declared > file_len - offset - OPCODE_LEN_SIZE {
+                        stop_reason = Some(explain_stop(&mut probe, offset, file_len, None));
+                        break;
+                    }
+                }
+                let n = usize::try_from((want as u64).min(file_len - fed)).unwrap_or(usize::MAX);
+                if n == 0 {
+                    reader.notify_read(0);
+                    continue;
+                }
+                let buf = reader.insert(n);
+                let got = loop {
+                    match input.read(buf) {
+                        Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
+                        r => break r,
+                    }
+                }
+                .map_err(io_err(path, "cannot read"))?;
+                fed += got as u64;
+                reader.notify_read(got);
+            }
+            Ok(LinearReadEvent::Record { opcode, data }) => {
+                let record_offset = offset;
+                offset += OPCODE_LEN_SIZE + data.len() as u64;
+                footer_seen |= opcode == op::FOOTER;
+                if scanner.record(record_offset, opcode, data).is_err() {
+                    scanner.scan.stopped_by_visitor = true;
+                    return Ok(scanner.scan);
+                }
+            }
+            Err(e) => {
+                stop_reason = Some(explain_stop(&mut probe, offset, file_len, Some(&e)));
+                break;
+            }
+        }
+    }
+
+    let mut loss = scanner.loss;
+    let mut end = offset;
+    if footer_seen {
+        let mut tail = [0u8; 8];
+        let n = read_at(&mut probe, offset, &mut tail).map_err(io_err(path, "cannot read"))?;
+        if n == 8 && tail == *mcap::MAGIC {
+            end = offset + magic_len;
+            if end < file_len {
+                stop_reason = Some(format!("{} bytes after the end magic at offset {offset}", file_len - end));
+            }
+        } else {
+            stop_reason = Some(format!("footer is not followed by the end magic at offset {offset}"));
+        }
+    }
+    let reason = match stop_reason {
+        Some(r) => Some(r),
+        None if !footer_seen => Some(format!(
+            "file ends after a complete record at offset {offset} without data end/footer: writer did not finish it"
+        )),
+        None => None,
+    };
+    loss.stopped_at = end;
+    loss.unread_bytes = file_len - end;
+    if let Some(reason) = &reason {
+        tracing::info!(path = %path.display(), stopped_at = end, unread = loss.unread_bytes, %reason, "file not read to its end");
+        loss.reason = reason.clone();
+    }
+    let mut scan = scanner.scan;
+    if reason.is_some() || !scan.finished || loss.lost_anything() {
+        if loss.reason.is_empty() {
+            loss.reason = "file has no footer and end magic".into();
+        }
+        scan.loss = Some(loss);
+    }
+    Ok(scan)
+}
+
+// ---------------------------------------------------------------------------------------------
+// Inspection report
+// ---------------------------------------------------------------------------------------------
+
+/// A stretch where a stream went silent: two consecutive log times more than two nominal periods
+/// apart.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct Gap {
+    /// Log time (ns) of the message before the gap.
+    pub start_ns: u64,
+    /// Log time (ns) of the message after the gap.
+    pub end_ns: u64,
+    /// `(end_ns - start_ns)` in seconds.
+    pub duration_s: f64,
+}
+
+/// One stream (topic), over all files given.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct StreamReport {
+    /// Topic name.
+    pub topic: String,
+    /// Schema (message type) name, e.g. `sensor_msgs/msg/Imu`; empty when the channel has none.
+    pub schema: String,
+    /// Schema encoding, e.g. `ros2msg`.
+    pub schema_encoding: String,
+    /// Message encoding, e.g. `cdr`.
+    pub encoding: String,
+    /// Files holding this stream, in the order given.
+    pub files: Vec<String>,
+    /// Number of messages.
+    pub messages: u64,
+    /// Mean rate in Hz: `(messages - 1) / span_s`; null with fewer than 2 messages or zero span.
+    pub rate_hz: Option<f64>,
+    /// First log time (ns since the Unix epoch, host receive time); null when no message.
+    pub first_ns: Option<u64>,
+    /// Last log time (ns); null when no message.
+    pub last_ns: Option<u64>,
+    /// `(last_ns - first_ns)` in seconds; 0 with fewer than 2 messages.
+    pub span_s: f64,
+    /// Nominal message period (s) used for gap detection; null when it could not be set.
+    pub nominal_period_s: Option<f64>,
+    /// Where `nominal_period_s` comes from: `"configured"` (the nominal rate given for the topic)
+    /// or `"median"` (the median interval between messages); null when unset.
+    pub nominal_source: Option<String>,
+    /// Gaps: consecutive log times more than two nominal periods apart, in time order.
+    pub gaps: Vec<Gap>,
+    /// Messages dropped at the source: the sum of the gaps in the message `sequence` numbers (the
+    /// device's own counter, truncated to u32, taken in log-time order; a step back or a repeat
+    /// is not counted). Null (unknown) when a file holding the stream has all sequences zero,
+    /// as rosbag2 writes them.
+    pub drops: Option<u64>,
+    /// Sum of the message payload sizes (bytes).
+    pub bytes: u64,
+}
+
+/// One file.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct FileReport {
+    /// Path as given.
+    pub path: String,
+    /// Size on disk (bytes).
+    pub bytes: u64,
+    /// True when the file ends with a valid footer and the end magic (a writer finished it).
+    pub finished: bool,
+    /// Header profile (e.g. `ros2`); null when the header could not be read.
+    pub profile: Option<String>,
+    /// Header library (the writer); null when the header could not be read.
+    pub library: Option<String>,
+    /// Messages read.
+    pub messages: u64,
+    /// Complete chunks read (damaged ones included).
+    pub chunks: u64,
+    /// Chunk compressions used (`none`, `zstd`, `lz4`, ...), sorted.
+    pub compression: Vec<String>,
+    /// Attachment names, in file order.
+    pub attachments: Vec<String>,
+    /// Metadata record names, in file order.
+    pub metadata: Vec<String>,
+    /// Message count of the summary's Statistics record; null when the file has none (e.g. an
+    /// unfinished file). Differs from `messages` only for a damaged file.
+    pub statistics_messages: Option<u64>,
+    /// What could not be read; null when the whole file was read and it is finished.
+    pub loss: Option<Loss>,
+}
+
+/// The report of [`inspect_files`].
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct InspectReport {
+    /// One entry per file, in the order given.
+    pub files: Vec<FileReport>,
+    /// One entry per topic, sorted by topic.
+    pub streams: Vec<StreamReport>,
+    /// Total messages over all files.
+    pub messages: u64,
+}
+
+#[derive(Default)]
+struct StreamAcc {
+    schema: String,
+    schema_encoding: String,
+    encoding: String,
+    files: BTreeSet<usize>,
+    /// (log_time, sequence) per message.
+    samples: Vec<(u64, u32)>,
+    bytes: u64,
+}
+
+struct InspectVisitor<'a> {
+    file_index: usize,
+    streams: &'a mut BTreeMap<String, StreamAcc>,
+}
+
+impl ScanVisitor for InspectVisitor<'_> {
+    fn channel(&mut self, channel: &ChannelInfo) -> Result<(), Stop> {
+        let acc = self.streams.entry(channel.topic.clone()).or_default();
+        if acc.files.is_empty() && acc.samples.is_empty() {
+            acc.schema = channel.schema_name.clone();
+            acc.schema_encoding = channel.schema_encoding.clone();
+            acc.encoding = channel.message_encoding.clone();
+        }
+        acc.files.insert(self.file_index);
+        Ok(())
+    }
+    fn message(&mut self, channel: &ChannelInfo, header: &records::MessageHeader, data: &[u8]) -> Result<(), Stop> {
+        let acc = self.streams.get_mut(&channel.topic).expect("channel delivered before its messages");
+        acc.samples.push((header.log_time, header.sequence));
+        acc.bytes += data.len() as u64;
+        Ok(())
+    }
+}
+
+fn median(mut v: Vec<u64>) -> Option<u64> {
+    if v.is_empty() {
+        return None;
+    }
+    let mid = v.len() / 2;
+    let (_, m, _) = v.select_nth_unstable(mid);
+    Some(*m)
+}
+
+fn stream_report(
+    topic: String,
+    mut acc: StreamAcc,
+    files: &[String],
+    file_sequences_set: &[bool],
+    nominal_rate_hz: &BTreeMap<String, f64>,
+) -> StreamReport {
+    // Stable: equal log times keep file order (files are given in sequence order).
+    acc.samples.sort_by_key(|s| s.0);
+    let n = acc.samples.len() as u64;
+    let first_ns = acc.samples.first().map(|s| s.0);
+    let last_ns = acc.samples.last().map(|s| s.0);
+    let span_ns = match (first_ns, last_ns) {
+        (Some(a), Some(b)) => b - a,
+        _ => 0,
+    };
+    let span_s = span_ns as f64 * 1e-9;
+    let rate_hz = (n >= 2 && span_ns > 0).then(|| (n - 1) as f64 / span_s);
+
+    let configured = nominal_rate_hz
+        .get(&topic)
+        .filter(|r| r.is_finite() && **r > 0.0)
+        .map(|r| 1e9 / r);
+    let intervals: Vec<u64> = acc.samples.windows(2).map(|w| w[1].0 - w[0].0).collect();
+    let (period_ns, source) = match configured {
+        Some(p) => (Some(p), Some("configured")),
+        None => match median(intervals.iter().copied().filter(|&d| d > 0).collect()) {
+            Some(m) => (Some(m as f64), Some("median")),
+            None => (None, None),
+        },
+    };
+    let mut gaps = Vec::new();
+    if let Some(p) = period_ns {
+        for w in acc.samples.windows(2) {
+            let d = w[1].0 - w[0].0;
+            if d as f64 > 2.0 * p {
+                gaps.push(Gap { start_ns: w[0].0, end_ns: w[1].0, duration_s: d as f64 * 1e-9 });
+            }
+        }
+    }
+    let drops = if acc.files.iter().all(|&f| file_sequences_set[f]) {
+        let mut sum = 0u64;
+        for w in acc.samples.windows(2) {
+            let step = w[1].1.wrapping_sub(w[0].1);
+            // A step of 0 repeats a number; a step in the upper half of u32 is a step back (device
+            // restart or reordering), not 4 billion drops.
+            if (1..1u32 << 31).contains(&step) {
+                sum += u64::from(step - 1);
+            }
+        }
+        Some(sum)
+    } else {
+        None
+    };
+    StreamReport {
+        topic,
+        schema: acc.schema,
+        schema_encoding: acc.schema_encoding,
+        encoding: acc.encoding,
+        files: acc.files.iter().map(|&i| files[i].clone()).collect(),
+        messages: n,
+        rate_hz,
+        first_ns,
+        last_ns,
+        span_s,
+        nominal_period_s: period_ns.map(|p| p * 1e-9),
+        nominal_source: source.map(str::to_string),
+        gaps,
+        drops,
+        bytes: acc.bytes,
+    }
+}
+
+/// Reads every file (finished or not) and reports per file and per stream (topic, merged over the
+/// files). `nominal_rate_hz` maps a topic to its nominal rate, used for gap detection; a topic not
+/// in it uses the median interval between its messages.
+pub fn inspect_files(
+    paths: &[PathBuf],
+    nominal_rate_hz: &BTreeMap<String, f64>,
+) -> Result<InspectReport, InspectError> {
+    if paths.is_empty() {
+        return Err(InspectError::NoFiles);
+    }
+    let mut streams: BTreeMap<String, StreamAcc> = BTreeMap::new();
+    let mut files = Vec::with_capacity(paths.len());
+    let mut names = Vec::with_capacity(paths.len());
+    let mut sequences_set = Vec::with_capacity(paths.len());
+    for (file_index, path) in paths.iter().enumerate() {
+        let mut visitor = InspectVisitor { file_index, streams: &mut streams };
+        let scan = scan_file(path, &mut visitor)?;
+        let name = path.to_string_lossy().into_owned();
+        names.push(name.clone());
+        sequences_set.push(scan.sequences_set);
+        files.push(FileReport {
+            path: name,
+            bytes: scan.bytes,
+            finished: scan.finished,
+            profile: scan.header.as_ref().map(|h| h.profile.clone()),
+            library: scan.header.as_ref().map(|h| h.library.clone()),
+            messages: scan.messages,
+            chunks: scan.chunks,
+            compression: scan
+                .chunk_compression
+                .keys()
+                .map(|c| if c.is_empty() { "none".to_string() } else { c.clone() })
+                .collect(),
+            attachments: scan.attachments,
+            metadata: scan.metadata,
+            statistics_messages: scan.statistics.as_ref().map(|s| s.message_count),
+            loss: scan.loss,
+        });
+    }
+    let streams: Vec<StreamReport> = streams
+        .into_iter()
+        .map(|(topic, acc)| stream_report(topic, acc, &names, &sequences_set, nominal_rate_hz))
+        .collect();
+    let messages = files.iter().map(|f| f.messages).sum();
+    Ok(InspectReport { files, streams, messages })
+}
+
+fn human_bytes(b: u64) -> String {
+    const UNITS: [&str; 5] = ["B", "KiB", "MiB", "GiB", "TiB"];
+    let mut v = b as f64;
+    let mut u = 0;
+    while v >= 1024.0 && u < UNITS.len() - 1 {
+        v /= 1024.0;
+        u += 1;
+    }
+    if u == 0 {
+        format!("{b} B")
+    } else {
+        format!("{v:.1} {}", UNITS[u])
+    }
+}
+
+impl InspectReport {
+    /// True when any file lost something (unread tail, damaged chunk, skipped record).
+    pub fn lost_anything(&self) -> bool {
+        self.files.iter().any(|f| f.loss.as_ref().is_some_and(Loss::lost_anything))
+    }
+
+    /// A compact human-readable table: files, then streams.
+    pub fn to_text(&self) -> String {
+        let mut out = String::new();
+        let pw = self.files.iter().map(|f| f.path.len()).max().unwrap_or(4).max(4);
+        let _ = writeln!(out, "{:<pw$}  {:>10}  {:<8}  {:>9}  {:<7}  {}", "file", "size", "finished", "messages", "profile", "library");
+        for f in &self.files {
+            let _ = writeln!(
+                out,
+                "{:<pw$}  {:>10}  {:<8}  {:>9}  {:<7}  {}",
+                f.path,
+                human_bytes(f.bytes),
+                if f.finished { "yes" } else { "NO" },
+                f.messages,
+                f.profile.as_deref().unwrap_or("?"),
+                f.library.as_deref().unwrap_or("?"),
+            );
+            if !f.attachments.is_empty() {
+                let _ = writeln!(out, "    attachments: {}", f.attachments.join(", "));
+            }
+            if !f.metadata.is_empty() {
+                let _ = writeln!(out, "    metadata: {}", f.metadata.join(", "));
+            }
+            if let Some(loss) = &f.loss {
+                let _ = writeln!(
+                    out,
+                    "    read up to offset {}, {} unread: {}",
+                    loss.stopped_at,
+                    human_bytes(loss.unread_bytes),
+                    loss.reason
+                );
+                for c in &loss.bad_chunks {
+                    let _ = writeln!(out, "    chunk at offset {} discarded ({} messages): {}", c.offset, c.messages_lost, c.reason);
+                }
+                for s in &loss.skipped_records {
+                    let _ = writeln!(out, "    skipped {} record at offset {}: {}", opcode_name(s.opcode), s.offset, s.reason);
+                }
+            }
+        }
+        let tw = self.streams.iter().map(|s| s.topic.len()).max().unwrap_or(5).max(5);
+        let sw = self.streams.iter().map(|s| s.schema.len()).max().unwrap_or(6).max(6);
+        let _ = writeln!(out);
+        let _ = writeln!(
+            out,
+            "{:<tw$}  {:<sw$}  {:>9}  {:>9}  {:>9}  {:>7}  {:>5}  {:>9}  {:>10}",
+            "topic", "schema", "messages", "rate_hz", "span_s", "drops", "gaps", "max_gap_s", "bytes"
+        );
+        for s in &self.streams {
+            let max_gap = s.gaps.iter().map(|g| g.duration_s).fold(None, |m: Option<f64>, d| Some(m.map_or(d, |m| m.max(d))));
+            let _ = writeln!(
+                out,
+                "{:<tw$}  {:<sw$}  {:>9}  {:>9}  {:>9.3}  {:>7}  {:>5}  {:>9}  {:>10}",
+                s.topic,
+                s.schema,
+                s.messages,
+                s.rate_hz.map_or("-".into(), |r| format!("{r:.2}")),
+                s.span_s,
+                s.drops.map_or("?".into(), |d| d.to_string()),
+                s.gaps.len(),
+                max_gap.map_or("-".into(), |g| format!("{g:.3}")),
+                human_bytes(s.bytes),
+            );
+        }
+        out
+    }
+}
+
+/// Lists the `*.mcap` files of a session directory, sorted by name.
+pub fn session_files(dir: &Path) -> Result<Vec<PathBuf>, InspectError> {
+    let meta = match std::fs::metadata(dir) {
+        Ok(m) => m,
+        Err(e) if e.kind() == io::ErrorKind::NotFound => {
+            return Err(InspectError::NoSuchDir { path: dir.to_path_buf() })
+        }
+        Err(e) => return Err(io_err(dir, "cannot stat")(e)),
+    };
+    if !meta.is_dir() {
+        return Err(InspectError::NotADir { path: dir.to_path_buf() });
+    }
+    let mut files = Vec::new();
+    for entry in std::fs::read_dir(dir).map_err(io_err(dir, "cannot list"))? {
+        let entry = entry.map_err(io_err(dir, "cannot list"))?;
+        let path = entry.path();
+        if path.extension().is_some_and(|e| e == "mcap") && path.is_file() {
+            files.push(path);
+        }
+    }
+    if files.is_empty() {
+        return Err(InspectError::NoMcapFiles { path: dir.to_path_buf() });
+    }
+    files.sort();
+    Ok(files)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::borrow::Cow;
+    use std::io::Write;
+
+    /// Writes a small chunked file: two channels, `n` messages each, flushed every 10 messages.
+    /// Sequence numbers of /b skip 2 numbers once.
+    fn write_file(path: &Path, n: u32, finish: bool) {
+        let file = std::io::BufWriter::new(File::create(path).unwrap());
+        let mut w = mcap::WriteOptions::new()
+            .profile("ros2")
+            .compression(None)
+            .create(file)
+            .unwrap();
+        let schema = w.add_schema("std_msgs/msg/String", "ros2msg", b"string data").unwrap();
+        let a = w.add_channel(schema, "/a", "cdr", &BTreeMap::new()).unwrap();
+        let b = w.add_channel(schema, "/b", "cdr", &BTreeMap::new()).unwrap();
+        for i in 0..n {
+            let t = 1_000_000_000 + u64::from(i) * 10_000_000; // 100 Hz
+            let seq_b = if i >= 5 { i + 3 } else { i + 1 };
+            w.write_to_known_channel(
+                &records::MessageHeader { channel_id: a, sequence: i + 1, log_time: t, publish_time: t },
+                &[1, 2, 3, 4],
+            )
+            .unwrap();
+            w.write_to_known_channel(
+                &records::MessageHeader { channel_id: b, sequence: seq_b, log_time: t + 1, publish_time: t + 1 },
+                &[0xAB; 10],
+            )
+            .unwrap();
+            if i % 10 == 9 {
+                w.flush().unwrap();
+            }
+        }
+        w.write_metadata(&records::Metadata { name: "m".into(), metadata: BTreeMap::new() }).unwrap();
+        w.attach(&mcap::Attachment {
+            log_time: 1,
+            create_time: 1,
+            name: "calib.yaml".into(),
+            media_type: "text/yaml".into(),
+            data: Cow::Borrowed(b"x: 1"),
+        })
+        .unwrap();
+        if finish {
+            w.finish().unwrap();
+        } else {
+            w.flush().unwrap();
+            std::mem::forget(w);
+        }
+    }
+
+    #[test]
+    fn finished_file_report() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("dev.mcap");
+        write_file(&p, 50, true);
+        let report = inspect_files(&[p.clone()], &BTreeMap::new()).unwrap();
+        assert_eq!(report.messages, 100);
+        let f = &report.files[0];
+        assert!(f.finished);
+        assert!(f.loss.is_none(), "{:?}", f.loss);
+        assert_eq!(f.profile.as_deref(), Some("ros2"));
+        assert_eq!(f.attachments, vec!["calib.yaml"]);
+        assert_eq!(f.metadata, vec!["m"]);
+        assert_eq!(f.statistics_messages, Some(100));
+        assert_eq!(f.chunks, 5);
+        let a = &report.streams[0];
+        assert_eq!((a.topic.as_str(), a.messages, a.drops), ("/a", 50, Some(0)));
+        assert!((a.rate_hz.unwrap() - 100.0).abs() < 1e-9);
+        assert!(a.gaps.is_empty());
+        assert_eq!(a.bytes, 200);
+        let b = &report.streams[1];
+        assert_eq!((b.topic.as_str(), b.drops), ("/b", Some(2)));
+        assert_eq!(b.schema, "std_msgs/msg/String");
+        let json = serde_json::to_value(&report).unwrap();
+        assert_eq!(json["streams"][1]["drops"], 2);
+        assert!(report.to_text().contains("/b"));
+    }
+
+    #[test]
+    fn unfinished_file_keeps_flushed_chunks() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("dev.mcap");
+        write_file(&p, 50, false);
+        let report = inspect_files(&[p], &BTreeMap::new()).unwrap();
+        let f = &report.files[0];
+        assert!(!f.finished);
+        assert_eq!(f.messages, 100);
+        let loss = f.loss.as_ref().unwrap();
+        assert_eq!(loss.unread_bytes, 0);
+        assert!(loss.reason.contains("without data end"), "{}", loss.reason);
+    }
+
+    #[test]
+    fn gaps_and_configured_rate() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("g.mcap");
+        let mut w = mcap::WriteOptions::new().compression(None).create(std::io::BufWriter::new(File::create(&p).unwrap())).unwrap();
+        let ch = w.add_channel(0, "/imu", "cdr", &BTreeMap::new()).unwrap();
+        let mut t = 0u64;
+        for i in 0..20u32 {
+            t += if i == 10 { 50_000_000 } else { 10_000_000 };
+            w.write_to_known_channel(&records::MessageHeader { channel_id: ch, sequence: 0, log_time: t, publish_time: t }, &[0]).unwrap();
+        }
+        w.finish().unwrap();
+        drop(w);
+        let r = inspect_files(&[p.clone()], &BTreeMap::new()).unwrap();
+        let s = &r.streams[0];
+        assert_eq!(s.drops, None, "all-zero sequences mean unknown drops");
+        assert_eq!(s.nominal_source.as_deref(), Some("median"));
+        assert_eq!(s.gaps.len(), 1);
+        assert_eq!(s.gaps[0].end_ns - s.gaps[0].start_ns, 50_000_000);
+        // Configured 20 Hz: the 50 ms gap is within two periods (100 ms).
+        let r = inspect_files(&[p], &BTreeMap::from([("/imu".to_string(), 20.0)])).unwrap();
+        assert!(r.streams[0].gaps.is_empty());
+        assert_eq!(r.streams[0].nominal_source.as_deref(), Some("configured"));
+    }
+
+    #[test]
+    fn errors_name_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let empty = dir.path().join("empty.mcap");
+        File::create(&empty).unwrap();
+        let e = inspect_files(&[empty.clone()], &BTreeMap::new()).unwrap_err();
+        assert!(matches!(e, InspectError::Empty { .. }));
+        assert!(e.to_string().contains("empty.mcap"));
+        let garbage = dir.path().join("garbage.mcap");
+        File::create(&garbage).unwrap().write_all(b"this is not mcap at all").unwrap();
+        let e = inspect_files(&[garbage], &BTreeMap::new()).unwrap_err();
+        assert!(matches!(e, InspectError::NotMcap { .. }), "{e}");
+        assert!(e.to_string().contains("garbage.mcap"));
+        let short = dir.path().join("short.mcap");
+        File::create(&short).unwrap().write_all(&mcap::MAGIC[..3]).unwrap();
+        let e = inspect_files(&[short], &BTreeMap::new()).unwrap_err();
+        assert!(e.to_string().contains("truncated inside"), "{e}");
+        let missing = dir.path().join("missing.mcap");
+        let e = inspect_files(&[missing], &BTreeMap::new()).unwrap_err();
+        assert!(matches!(e, InspectError::Io { .. }) && e.to_string().contains("missing.mcap"));
+    }
+
+    #[test]
+    fn session_files_lists_sorted_and_errors() {
+        let dir = tempfile::tempdir().unwrap();
+        assert!(matches!(session_files(&dir.path().join("nope")), Err(InspectError::NoSuchDir { .. })));
+        assert!(matches!(session_files(dir.path()), Err(InspectError::NoMcapFiles { .. })));
+        for name in ["b.mcap", "a-0002.mcap", "a-0001.mcap", "session.toml", "x.mcap.unfinished"] {
+            File::create(dir.path().join(name)).unwrap();
+        }
+        let names: Vec<_> = session_files(dir.path())
+            .unwrap()
+            .iter()
+            .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
+            .collect();
+        assert_eq!(names, ["a-0001.mcap", "a-0002.mcap", "b.mcap"]);
+        let f = dir.path().join("b.mcap");
+        assert!(matches!(session_files(&f), Err(InspectError::NotADir { .. })));
+    }
+
+    #[test]
+    fn bad_chunk_crc_is_reported_and_skipped() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("crc.mcap");
+        write_file(&p, 30, true);
+        let mut bytes = std::fs::read(&p).unwrap();
+        // Flip a byte of the payload [5; 10] of some /b message in the second chunk.
+        let pos = bytes.windows(10).enumerate().filter(|(_, w)| *w == [0xABu8; 10]).nth(15).unwrap().0;
+        bytes[pos] ^= 0xff;
+        std::fs::write(&p, &bytes).unwrap();
+        let r = inspect_files(&[p], &BTreeMap::new()).unwrap();
+        let f = &r.files[0];
+        let loss = f.loss.as_ref().expect("loss reported");
+        assert_eq!(loss.bad_chunks.len(), 1);
+        assert_eq!(loss.bad_chunks[0].messages_lost, 20);
+        assert!(loss.bad_chunks[0].reason.contains("CRC"), "{}", loss.bad_chunks[0].reason);
+        assert_eq!(f.messages, 40);
+        assert!(r.lost_anything());
+    }
+
+    #[test]
+    fn random_garbage_after_magic_never_panics() {
+        // Deterministic xorshift: random record streams after a valid magic.
+        let mut x = 0x9E3779B97F4A7C15u64;
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("rnd.mcap");
+        for round in 0..200 {
+            let mut bytes = mcap::MAGIC.to_vec();
+            let n = 16 + (round * 37) % 600;
+            for _ in 0..n {
+                x ^= x << 13;
+                x ^= x >> 7;
+                x ^= x << 17;
+                // Small opcodes and small lengths, so some records frame correctly.
+                bytes.push(match x % 5 {
+                    0 => (x >> 8) as u8 % 0x12,
+                    1 | 2 => 0,
+                    _ => (x >> 16) as u8,
+                });
+            }
+            std::fs::write(&p, &bytes).unwrap();
+            let scan = scan_file(&p, &mut NoVisitor).unwrap();
+            assert!(scan.loss.is_some());
+        }
+    }
+}
