@@ -58,7 +58,11 @@ pub enum InspectError {
 }
 
 fn io_err<'a>(path: &'a Path, what: &'static str) -> impl FnOnce(io::Error) -> InspectError + 'a {
-    move |source| InspectError::Io { path: path.to_path_buf(), what, source }
+    move |source| InspectError::Io {
+        path: path.to_path_buf(),
+        what,
+        source,
+    }
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -94,7 +98,8 @@ pub struct Stop;
 
 /// Receives the content of a file during [`scan_file`], in file order. Records of a chunk are only
 /// delivered once the whole chunk decoded and its CRC (when set) matched. Schemas and channels are
-/// delivered the first time their id is seen in the data section; summary-section copies are not.
+/// delivered the first time their id is seen: in the data section, or for those only present in
+/// the summary section (channels without messages, from lazy writers), when the summary is read.
 pub trait ScanVisitor {
     fn header(&mut self, _header: &records::Header) -> Result<(), Stop> {
         Ok(())
@@ -316,7 +321,8 @@ fn decode_chunk(body: &[u8], validate_crc: bool) -> Result<ChunkRecords, (String
     }
     // A second sans-io reader, fed just this chunk record, does the decompression and checks the
     // CRC of the whole chunk before yielding its first record (prevalidate).
-    let limit = usize::try_from(header.uncompressed_size.max(body.len() as u64)).unwrap_or(usize::MAX);
+    let limit =
+        usize::try_from(header.uncompressed_size.max(body.len() as u64)).unwrap_or(usize::MAX);
     let mut reader = LinearReader::new_with_options(
         LinearReaderOptions::default()
             .with_skip_start_magic(true)
@@ -365,7 +371,10 @@ fn decode_chunk(body: &[u8], validate_crc: bool) -> Result<ChunkRecords, (String
                 recs.push((opcode, start..arena.len()));
             }
             Err(McapError::UnexpectedEof) => {
-                return Err(("chunk records overrun the chunk (truncated record inside)".into(), messages))
+                return Err((
+                    "chunk records overrun the chunk (truncated record inside)".into(),
+                    messages,
+                ))
             }
             Err(e @ McapError::BadChunkCrc { .. }) => {
                 // Count what the damaged chunk held, to report it as lost.
@@ -378,7 +387,11 @@ fn decode_chunk(body: &[u8], validate_crc: bool) -> Result<ChunkRecords, (String
             Err(e) => return Err((e.to_string(), messages)),
         }
     }
-    Ok(ChunkRecords { header, arena, records: recs })
+    Ok(ChunkRecords {
+        header,
+        arena,
+        records: recs,
+    })
 }
 
 /// Checks what `parse_record` would slice for an attachment, which it does not check itself.
@@ -386,10 +399,18 @@ fn attachment_body_ok(body: &[u8]) -> bool {
     let rd_u32 = |at: usize| -> Option<usize> {
         Some(u32::from_le_bytes(body.get(at..at + 4)?.try_into().ok()?) as usize)
     };
-    let Some(name_len) = rd_u32(16) else { return false };
-    let Some(media_at) = 20usize.checked_add(name_len) else { return false };
-    let Some(media_len) = rd_u32(media_at) else { return false };
-    let Some(header_len) = media_at.checked_add(4 + media_len + 8) else { return false };
+    let Some(name_len) = rd_u32(16) else {
+        return false;
+    };
+    let Some(media_at) = 20usize.checked_add(name_len) else {
+        return false;
+    };
+    let Some(media_len) = rd_u32(media_at) else {
+        return false;
+    };
+    let Some(header_len) = media_at.checked_add(4 + media_len + 8) else {
+        return false;
+    };
     body.len() >= header_len + 4
 }
 
@@ -403,19 +424,44 @@ struct Scanner<'v, V: ScanVisitor> {
 impl<V: ScanVisitor> Scanner<'_, V> {
     fn skip(&mut self, offset: u64, opcode: u8, reason: String) {
         tracing::warn!(path = %self.scan.path.display(), offset, opcode, %reason, "record skipped");
-        self.loss.skipped_records.push(SkippedRecord { offset, opcode, reason });
+        self.loss.skipped_records.push(SkippedRecord {
+            offset,
+            opcode,
+            reason,
+        });
     }
 
-    fn add_schema(&mut self, offset: u64, header: records::SchemaHeader, data: &[u8]) -> Result<(), Stop> {
+    fn add_schema(
+        &mut self,
+        offset: u64,
+        header: records::SchemaHeader,
+        data: &[u8],
+    ) -> Result<(), Stop> {
         if header.id == 0 {
-            self.skip(offset, op::SCHEMA, "schema with id 0 (reserved for no schema)".into());
+            self.skip(
+                offset,
+                op::SCHEMA,
+                "schema with id 0 (reserved for no schema)".into(),
+            );
             return Ok(());
         }
-        let info = SchemaInfo { id: header.id, name: header.name, encoding: header.encoding, data: data.to_vec() };
+        let info = SchemaInfo {
+            id: header.id,
+            name: header.name,
+            encoding: header.encoding,
+            data: data.to_vec(),
+        };
         match self.scan.schemas.get(&info.id) {
             Some(existing) if *existing == info => Ok(()),
             Some(_) => {
-                self.skip(offset, op::SCHEMA, format!("schema id {} redefined with other content; first kept", info.id));
+                self.skip(
+                    offset,
+                    op::SCHEMA,
+                    format!(
+                        "schema id {} redefined with other content; first kept",
+                        info.id
+                    ),
+                );
                 Ok(())
             }
             None => {
@@ -432,7 +478,14 @@ impl<V: ScanVisitor> Scanner<'_, V> {
         } else if let Some(s) = self.scan.schemas.get(&ch.schema_id) {
             (s.name.clone(), s.encoding.clone())
         } else {
-            self.skip(offset, op::CHANNEL, format!("channel {} ({}) refers to unknown schema {}", ch.id, ch.topic, ch.schema_id));
+            self.skip(
+                offset,
+                op::CHANNEL,
+                format!(
+                    "channel {} ({}) refers to unknown schema {}",
+                    ch.id, ch.topic, ch.schema_id
+                ),
+            );
             return Ok(());
         };
         let info = ChannelInfo {
@@ -447,7 +500,14 @@ impl<V: ScanVisitor> Scanner<'_, V> {
         match self.scan.channels.get(&info.id) {
             Some(existing) if *existing == info => Ok(()),
             Some(_) => {
-                self.skip(offset, op::CHANNEL, format!("channel id {} redefined with other content; first kept", info.id));
+                self.skip(
+                    offset,
+                    op::CHANNEL,
+                    format!(
+                        "channel id {} redefined with other content; first kept",
+                        info.id
+                    ),
+                );
                 Ok(())
             }
             None => {
@@ -458,15 +518,29 @@ impl<V: ScanVisitor> Scanner<'_, V> {
         }
     }
 
-    fn add_message(&mut self, offset: u64, header: records::MessageHeader, data: &[u8]) -> Result<(), Stop> {
+    fn add_message(
+        &mut self,
+        offset: u64,
+        header: records::MessageHeader,
+        data: &[u8],
+    ) -> Result<(), Stop> {
         let Some(channel) = self.scan.channels.get(&header.channel_id) else {
             self.loss.messages_lost += 1;
             // One note per channel id is enough.
             let already = self.loss.skipped_records.iter().any(|s| {
-                s.opcode == op::MESSAGE && s.reason.starts_with(&format!("message(s) on channel {} ", header.channel_id))
+                s.opcode == op::MESSAGE
+                    && s.reason
+                        .starts_with(&format!("message(s) on channel {} ", header.channel_id))
             });
             if !already {
-                self.skip(offset, op::MESSAGE, format!("message(s) on channel {} that has no Channel record", header.channel_id));
+                self.skip(
+                    offset,
+                    op::MESSAGE,
+                    format!(
+                        "message(s) on channel {} that has no Channel record",
+                        header.channel_id
+                    ),
+                );
             }
             return Ok(());
         };
@@ -487,7 +561,11 @@ impl<V: ScanVisitor> Scanner<'_, V> {
         let record = match mcap::parse_record(opcode, body) {
             Ok(r) => r,
             Err(e) => {
-                self.skip(offset, opcode, format!("malformed {} record: {e}", opcode_name(opcode)));
+                self.skip(
+                    offset,
+                    opcode,
+                    format!("malformed {} record: {e}", opcode_name(opcode)),
+                );
                 return Ok(());
             }
         };
@@ -500,9 +578,14 @@ impl<V: ScanVisitor> Scanner<'_, V> {
                     self.skip(offset, opcode, "second header record".into());
                 }
             }
-            Record::Schema { header, data } if !self.in_summary => self.add_schema(offset, header, &data)?,
-            Record::Channel(ch) if !self.in_summary => self.add_channel(offset, ch)?,
-            Record::Message { header, data } if !self.in_summary => self.add_message(offset, header, &data)?,
+            // Summary copies add the schemas and channels a lazy writer never put in the data
+            // section (libmcap writes them with the first message, so a topic without messages
+            // is only in the summary).
+            Record::Schema { header, data } => self.add_schema(offset, header, &data)?,
+            Record::Channel(ch) => self.add_channel(offset, ch)?,
+            Record::Message { header, data } if !self.in_summary => {
+                self.add_message(offset, header, &data)?
+            }
             Record::Attachment { header, data, .. } if !self.in_summary => {
                 self.scan.attachments.push(header.name.clone());
                 self.visitor.attachment(&mcap::Attachment {
@@ -522,9 +605,11 @@ impl<V: ScanVisitor> Scanner<'_, V> {
             Record::Unknown { opcode, data } if opcode >= 0x80 && !self.in_summary => {
                 self.visitor.private_record(opcode, &data, false)?
             }
-            Record::Unknown { opcode, .. } if opcode < 0x80 => {
-                self.skip(offset, opcode, format!("record with unknown opcode {opcode:#04x}"))
-            }
+            Record::Unknown { opcode, .. } if opcode < 0x80 => self.skip(
+                offset,
+                opcode,
+                format!("record with unknown opcode {opcode:#04x}"),
+            ),
             // Indexes, summary offsets, the footer and summary copies carry nothing to keep.
             _ => {}
         }
@@ -539,11 +624,20 @@ impl<V: ScanVisitor> Scanner<'_, V> {
             Err((reason, messages_lost)) => {
                 tracing::warn!(path = %self.scan.path.display(), offset, %reason, messages_lost, "chunk discarded");
                 self.loss.messages_lost += messages_lost;
-                self.loss.bad_chunks.push(BadChunk { offset, bytes, messages_lost, reason });
+                self.loss.bad_chunks.push(BadChunk {
+                    offset,
+                    bytes,
+                    messages_lost,
+                    reason,
+                });
                 return Ok(());
             }
         };
-        *self.scan.chunk_compression.entry(decoded.header.compression.clone()).or_insert(0) += 1;
+        *self
+            .scan
+            .chunk_compression
+            .entry(decoded.header.compression.clone())
+            .or_insert(0) += 1;
         self.visitor.chunk_start(offset, &decoded.header)?;
         for (opcode, range) in &decoded.records {
             let data = &decoded.arena[range.clone()];
@@ -554,7 +648,11 @@ impl<V: ScanVisitor> Scanner<'_, V> {
                     continue;
                 }
                 o => {
-                    self.skip(offset, o, format!("{} record inside a chunk ignored", opcode_name(o)));
+                    self.skip(
+                        offset,
+                        o,
+                        format!("{} record inside a chunk ignored", opcode_name(o)),
+                    );
                     continue;
                 }
             };
@@ -567,7 +665,11 @@ impl<V: ScanVisitor> Scanner<'_, V> {
                     if *opcode == op::MESSAGE {
                         self.loss.messages_lost += 1;
                     }
-                    self.skip(offset, *opcode, format!("malformed {} record in chunk: {e}", opcode_name(*opcode)));
+                    self.skip(
+                        offset,
+                        *opcode,
+                        format!("malformed {} record in chunk: {e}", opcode_name(*opcode)),
+                    );
                 }
             }
         }
@@ -592,7 +694,9 @@ fn explain_stop(file: &mut File, offset: u64, file_len: u64, err: Option<&McapEr
     let len = u64::from_le_bytes(prefix[1..].try_into().expect("8 bytes"));
     let name = opcode_name(opcode);
     if opcode == op::CHUNK && len == u64::MAX {
-        return format!("chunk at offset {offset} has placeholder length: writer did not finish it");
+        return format!(
+            "chunk at offset {offset} has placeholder length: writer did not finish it"
+        );
     }
     let body_left = remaining - OPCODE_LEN_SIZE;
     if len > body_left {
@@ -602,7 +706,9 @@ fn explain_stop(file: &mut File, offset: u64, file_len: u64, err: Option<&McapEr
     }
     match err {
         Some(e) => format!("{name} record (opcode {opcode:#04x}) at offset {offset}: {e}"),
-        None => format!("{name} record (opcode {opcode:#04x}) at offset {offset} could not be read"),
+        None => {
+            format!("{name} record (opcode {opcode:#04x}) at offset {offset} could not be read")
+        }
     }
 }
 
@@ -614,7 +720,9 @@ pub fn scan_file<V: ScanVisitor>(path: &Path, visitor: &mut V) -> Result<FileSca
     let mut file = File::open(path).map_err(io_err(path, "cannot open"))?;
     let file_len = file.metadata().map_err(io_err(path, "cannot stat"))?.len();
     if file_len == 0 {
-        return Err(InspectError::Empty { path: path.to_path_buf() });
+        return Err(InspectError::Empty {
+            path: path.to_path_buf(),
+        });
     }
     let magic_len = mcap::MAGIC.len() as u64;
     let mut magic = [0u8; 8];
@@ -622,7 +730,11 @@ pub fn scan_file<V: ScanVisitor>(path: &Path, visitor: &mut V) -> Result<FileSca
     if magic[..got] != mcap::MAGIC[..got] {
         return Err(InspectError::NotMcap {
             path: path.to_path_buf(),
-            detail: format!("bad magic {:02x?} (expected {:02x?})", &magic[..got], mcap::MAGIC),
+            detail: format!(
+                "bad magic {:02x?} (expected {:02x?})",
+                &magic[..got],
+                mcap::MAGIC
+            ),
         });
     }
     if got < magic.len() {
@@ -634,7 +746,9 @@ pub fn scan_file<V: ScanVisitor>(path: &Path, visitor: &mut V) -> Result<FileSca
     let finished_footer = tail_footer(path)?;
     let mut probe = File::open(path).map_err(io_err(path, "cannot open"))?;
     let mut input = BufReader::with_capacity(1 << 20, file);
-    input.seek(SeekFrom::Start(0)).map_err(io_err(path, "cannot seek"))?;
+    input
+        .seek(SeekFrom::Start(0))
+        .map_err(io_err(path, "cannot seek"))?;
 
     let mut scanner = Scanner {
         visitor,
@@ -664,7 +778,8 @@ pub fn scan_file<V: ScanVisitor>(path: &Path, visitor: &mut V) -> Result<FileSca
             Ok(LinearReadEvent::ReadRequest(want)) => {
                 if want > BIG_READ {
                     let mut prefix = [0u8; 9];
-                    let n = read_at(&mut probe, offset, &mut prefix).map_err(io_err(path, "cannot read"))?;
+                    let n = read_at(&mut probe, offset, &mut prefix)
+                        .map_err(io_err(path, "cannot read"))?;
                     let declared = u64::from_le_bytes(prefix[1..].try_into().expect("8 bytes"));
                     if n == 9 && declared > file_len - offset - OPCODE_LEN_SIZE {
                         stop_reason = Some(explain_stop(&mut probe, offset, file_len, None));
@@ -711,10 +826,15 @@ pub fn scan_file<V: ScanVisitor>(path: &Path, visitor: &mut V) -> Result<FileSca
         if n == 8 && tail == *mcap::MAGIC {
             end = offset + magic_len;
             if end < file_len {
-                stop_reason = Some(format!("{} bytes after the end magic at offset {offset}", file_len - end));
+                stop_reason = Some(format!(
+                    "{} bytes after the end magic at offset {offset}",
+                    file_len - end
+                ));
             }
         } else {
-            stop_reason = Some(format!("footer is not followed by the end magic at offset {offset}"));
+            stop_reason = Some(format!(
+                "footer is not followed by the end magic at offset {offset}"
+            ));
         }
     }
     let reason = match stop_reason {
@@ -863,8 +983,16 @@ impl ScanVisitor for InspectVisitor<'_> {
         acc.files.insert(self.file_index);
         Ok(())
     }
-    fn message(&mut self, channel: &ChannelInfo, header: &records::MessageHeader, data: &[u8]) -> Result<(), Stop> {
-        let acc = self.streams.get_mut(&channel.topic).expect("channel delivered before its messages");
+    fn message(
+        &mut self,
+        channel: &ChannelInfo,
+        header: &records::MessageHeader,
+        data: &[u8],
+    ) -> Result<(), Stop> {
+        let acc = self
+            .streams
+            .get_mut(&channel.topic)
+            .expect("channel delivered before its messages");
         acc.samples.push((header.log_time, header.sequence));
         acc.bytes += data.len() as u64;
         Ok(())
@@ -916,7 +1044,11 @@ fn stream_report(
         for w in acc.samples.windows(2) {
             let d = w[1].0 - w[0].0;
             if d as f64 > 2.0 * p {
-                gaps.push(Gap { start_ns: w[0].0, end_ns: w[1].0, duration_s: d as f64 * 1e-9 });
+                gaps.push(Gap {
+                    start_ns: w[0].0,
+                    end_ns: w[1].0,
+                    duration_s: d as f64 * 1e-9,
+                });
             }
         }
     }
@@ -968,7 +1100,10 @@ pub fn inspect_files(
     let mut names = Vec::with_capacity(paths.len());
     let mut sequences_set = Vec::with_capacity(paths.len());
     for (file_index, path) in paths.iter().enumerate() {
-        let mut visitor = InspectVisitor { file_index, streams: &mut streams };
+        let mut visitor = InspectVisitor {
+            file_index,
+            streams: &mut streams,
+        };
         let scan = scan_file(path, &mut visitor)?;
         let name = path.to_string_lossy().into_owned();
         names.push(name.clone());
@@ -984,7 +1119,13 @@ pub fn inspect_files(
             compression: scan
                 .chunk_compression
                 .keys()
-                .map(|c| if c.is_empty() { "none".to_string() } else { c.clone() })
+                .map(|c| {
+                    if c.is_empty() {
+                        "none".to_string()
+                    } else {
+                        c.clone()
+                    }
+                })
                 .collect(),
             attachments: scan.attachments,
             metadata: scan.metadata,
@@ -997,7 +1138,11 @@ pub fn inspect_files(
         .map(|(topic, acc)| stream_report(topic, acc, &names, &sequences_set, nominal_rate_hz))
         .collect();
     let messages = files.iter().map(|f| f.messages).sum();
-    Ok(InspectReport { files, streams, messages })
+    Ok(InspectReport {
+        files,
+        streams,
+        messages,
+    })
 }
 
 fn human_bytes(b: u64) -> String {
@@ -1018,14 +1163,26 @@ fn human_bytes(b: u64) -> String {
 impl InspectReport {
     /// True when any file lost something (unread tail, damaged chunk, skipped record).
     pub fn lost_anything(&self) -> bool {
-        self.files.iter().any(|f| f.loss.as_ref().is_some_and(Loss::lost_anything))
+        self.files
+            .iter()
+            .any(|f| f.loss.as_ref().is_some_and(Loss::lost_anything))
     }
 
     /// A compact human-readable table: files, then streams.
     pub fn to_text(&self) -> String {
         let mut out = String::new();
-        let pw = self.files.iter().map(|f| f.path.len()).max().unwrap_or(4).max(4);
-        let _ = writeln!(out, "{:<pw$}  {:>10}  {:<8}  {:>9}  {:<7}  {}", "file", "size", "finished", "messages", "profile", "library");
+        let pw = self
+            .files
+            .iter()
+            .map(|f| f.path.len())
+            .max()
+            .unwrap_or(4)
+            .max(4);
+        let _ = writeln!(
+            out,
+            "{:<pw$}  {:>10}  {:<8}  {:>9}  {:<7}  library",
+            "file", "size", "finished", "messages", "profile"
+        );
         for f in &self.files {
             let _ = writeln!(
                 out,
@@ -1052,23 +1209,57 @@ impl InspectReport {
                     loss.reason
                 );
                 for c in &loss.bad_chunks {
-                    let _ = writeln!(out, "    chunk at offset {} discarded ({} messages): {}", c.offset, c.messages_lost, c.reason);
+                    let _ = writeln!(
+                        out,
+                        "    chunk at offset {} discarded ({} messages): {}",
+                        c.offset, c.messages_lost, c.reason
+                    );
                 }
                 for s in &loss.skipped_records {
-                    let _ = writeln!(out, "    skipped {} record at offset {}: {}", opcode_name(s.opcode), s.offset, s.reason);
+                    let _ = writeln!(
+                        out,
+                        "    skipped {} record at offset {}: {}",
+                        opcode_name(s.opcode),
+                        s.offset,
+                        s.reason
+                    );
                 }
             }
         }
-        let tw = self.streams.iter().map(|s| s.topic.len()).max().unwrap_or(5).max(5);
-        let sw = self.streams.iter().map(|s| s.schema.len()).max().unwrap_or(6).max(6);
+        let tw = self
+            .streams
+            .iter()
+            .map(|s| s.topic.len())
+            .max()
+            .unwrap_or(5)
+            .max(5);
+        let sw = self
+            .streams
+            .iter()
+            .map(|s| s.schema.len())
+            .max()
+            .unwrap_or(6)
+            .max(6);
         let _ = writeln!(out);
         let _ = writeln!(
             out,
             "{:<tw$}  {:<sw$}  {:>9}  {:>9}  {:>9}  {:>7}  {:>5}  {:>9}  {:>10}",
-            "topic", "schema", "messages", "rate_hz", "span_s", "drops", "gaps", "max_gap_s", "bytes"
+            "topic",
+            "schema",
+            "messages",
+            "rate_hz",
+            "span_s",
+            "drops",
+            "gaps",
+            "max_gap_s",
+            "bytes"
         );
         for s in &self.streams {
-            let max_gap = s.gaps.iter().map(|g| g.duration_s).fold(None, |m: Option<f64>, d| Some(m.map_or(d, |m| m.max(d))));
+            let max_gap = s
+                .gaps
+                .iter()
+                .map(|g| g.duration_s)
+                .fold(None, |m: Option<f64>, d| Some(m.map_or(d, |m| m.max(d))));
             let _ = writeln!(
                 out,
                 "{:<tw$}  {:<sw$}  {:>9}  {:>9}  {:>9.3}  {:>7}  {:>5}  {:>9}  {:>10}",
@@ -1092,12 +1283,16 @@ pub fn session_files(dir: &Path) -> Result<Vec<PathBuf>, InspectError> {
     let meta = match std::fs::metadata(dir) {
         Ok(m) => m,
         Err(e) if e.kind() == io::ErrorKind::NotFound => {
-            return Err(InspectError::NoSuchDir { path: dir.to_path_buf() })
+            return Err(InspectError::NoSuchDir {
+                path: dir.to_path_buf(),
+            })
         }
         Err(e) => return Err(io_err(dir, "cannot stat")(e)),
     };
     if !meta.is_dir() {
-        return Err(InspectError::NotADir { path: dir.to_path_buf() });
+        return Err(InspectError::NotADir {
+            path: dir.to_path_buf(),
+        });
     }
     let mut files = Vec::new();
     for entry in std::fs::read_dir(dir).map_err(io_err(dir, "cannot list"))? {
@@ -1108,7 +1303,9 @@ pub fn session_files(dir: &Path) -> Result<Vec<PathBuf>, InspectError> {
         }
     }
     if files.is_empty() {
-        return Err(InspectError::NoMcapFiles { path: dir.to_path_buf() });
+        return Err(InspectError::NoMcapFiles {
+            path: dir.to_path_buf(),
+        });
     }
     files.sort();
     Ok(files)
@@ -1129,19 +1326,35 @@ mod tests {
             .compression(None)
             .create(file)
             .unwrap();
-        let schema = w.add_schema("std_msgs/msg/String", "ros2msg", b"string data").unwrap();
-        let a = w.add_channel(schema, "/a", "cdr", &BTreeMap::new()).unwrap();
-        let b = w.add_channel(schema, "/b", "cdr", &BTreeMap::new()).unwrap();
+        let schema = w
+            .add_schema("std_msgs/msg/String", "ros2msg", b"string data")
+            .unwrap();
+        let a = w
+            .add_channel(schema, "/a", "cdr", &BTreeMap::new())
+            .unwrap();
+        let b = w
+            .add_channel(schema, "/b", "cdr", &BTreeMap::new())
+            .unwrap();
         for i in 0..n {
             let t = 1_000_000_000 + u64::from(i) * 10_000_000; // 100 Hz
             let seq_b = if i >= 5 { i + 3 } else { i + 1 };
             w.write_to_known_channel(
-                &records::MessageHeader { channel_id: a, sequence: i + 1, log_time: t, publish_time: t },
+                &records::MessageHeader {
+                    channel_id: a,
+                    sequence: i + 1,
+                    log_time: t,
+                    publish_time: t,
+                },
                 &[1, 2, 3, 4],
             )
             .unwrap();
             w.write_to_known_channel(
-                &records::MessageHeader { channel_id: b, sequence: seq_b, log_time: t + 1, publish_time: t + 1 },
+                &records::MessageHeader {
+                    channel_id: b,
+                    sequence: seq_b,
+                    log_time: t + 1,
+                    publish_time: t + 1,
+                },
                 &[0xAB; 10],
             )
             .unwrap();
@@ -1149,7 +1362,11 @@ mod tests {
                 w.flush().unwrap();
             }
         }
-        w.write_metadata(&records::Metadata { name: "m".into(), metadata: BTreeMap::new() }).unwrap();
+        w.write_metadata(&records::Metadata {
+            name: "m".into(),
+            metadata: BTreeMap::new(),
+        })
+        .unwrap();
         w.attach(&mcap::Attachment {
             log_time: 1,
             create_time: 1,
@@ -1171,7 +1388,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("dev.mcap");
         write_file(&p, 50, true);
-        let report = inspect_files(&[p.clone()], &BTreeMap::new()).unwrap();
+        let report = inspect_files(std::slice::from_ref(&p), &BTreeMap::new()).unwrap();
         assert_eq!(report.messages, 100);
         let f = &report.files[0];
         assert!(f.finished);
@@ -1212,16 +1429,28 @@ mod tests {
     fn gaps_and_configured_rate() {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("g.mcap");
-        let mut w = mcap::WriteOptions::new().compression(None).create(std::io::BufWriter::new(File::create(&p).unwrap())).unwrap();
+        let mut w = mcap::WriteOptions::new()
+            .compression(None)
+            .create(std::io::BufWriter::new(File::create(&p).unwrap()))
+            .unwrap();
         let ch = w.add_channel(0, "/imu", "cdr", &BTreeMap::new()).unwrap();
         let mut t = 0u64;
         for i in 0..20u32 {
             t += if i == 10 { 50_000_000 } else { 10_000_000 };
-            w.write_to_known_channel(&records::MessageHeader { channel_id: ch, sequence: 0, log_time: t, publish_time: t }, &[0]).unwrap();
+            w.write_to_known_channel(
+                &records::MessageHeader {
+                    channel_id: ch,
+                    sequence: 0,
+                    log_time: t,
+                    publish_time: t,
+                },
+                &[0],
+            )
+            .unwrap();
         }
         w.finish().unwrap();
         drop(w);
-        let r = inspect_files(&[p.clone()], &BTreeMap::new()).unwrap();
+        let r = inspect_files(std::slice::from_ref(&p), &BTreeMap::new()).unwrap();
         let s = &r.streams[0];
         assert_eq!(s.drops, None, "all-zero sequences mean unknown drops");
         assert_eq!(s.nominal_source.as_deref(), Some("median"));
@@ -1238,16 +1467,22 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let empty = dir.path().join("empty.mcap");
         File::create(&empty).unwrap();
-        let e = inspect_files(&[empty.clone()], &BTreeMap::new()).unwrap_err();
+        let e = inspect_files(std::slice::from_ref(&empty), &BTreeMap::new()).unwrap_err();
         assert!(matches!(e, InspectError::Empty { .. }));
         assert!(e.to_string().contains("empty.mcap"));
         let garbage = dir.path().join("garbage.mcap");
-        File::create(&garbage).unwrap().write_all(b"this is not mcap at all").unwrap();
+        File::create(&garbage)
+            .unwrap()
+            .write_all(b"this is not mcap at all")
+            .unwrap();
         let e = inspect_files(&[garbage], &BTreeMap::new()).unwrap_err();
         assert!(matches!(e, InspectError::NotMcap { .. }), "{e}");
         assert!(e.to_string().contains("garbage.mcap"));
         let short = dir.path().join("short.mcap");
-        File::create(&short).unwrap().write_all(&mcap::MAGIC[..3]).unwrap();
+        File::create(&short)
+            .unwrap()
+            .write_all(&mcap::MAGIC[..3])
+            .unwrap();
         let e = inspect_files(&[short], &BTreeMap::new()).unwrap_err();
         assert!(e.to_string().contains("truncated inside"), "{e}");
         let missing = dir.path().join("missing.mcap");
@@ -1258,9 +1493,21 @@ mod tests {
     #[test]
     fn session_files_lists_sorted_and_errors() {
         let dir = tempfile::tempdir().unwrap();
-        assert!(matches!(session_files(&dir.path().join("nope")), Err(InspectError::NoSuchDir { .. })));
-        assert!(matches!(session_files(dir.path()), Err(InspectError::NoMcapFiles { .. })));
-        for name in ["b.mcap", "a-0002.mcap", "a-0001.mcap", "session.toml", "x.mcap.unfinished"] {
+        assert!(matches!(
+            session_files(&dir.path().join("nope")),
+            Err(InspectError::NoSuchDir { .. })
+        ));
+        assert!(matches!(
+            session_files(dir.path()),
+            Err(InspectError::NoMcapFiles { .. })
+        ));
+        for name in [
+            "b.mcap",
+            "a-0002.mcap",
+            "a-0001.mcap",
+            "session.toml",
+            "x.mcap.unfinished",
+        ] {
             File::create(dir.path().join(name)).unwrap();
         }
         let names: Vec<_> = session_files(dir.path())
@@ -1270,7 +1517,10 @@ mod tests {
             .collect();
         assert_eq!(names, ["a-0001.mcap", "a-0002.mcap", "b.mcap"]);
         let f = dir.path().join("b.mcap");
-        assert!(matches!(session_files(&f), Err(InspectError::NotADir { .. })));
+        assert!(matches!(
+            session_files(&f),
+            Err(InspectError::NotADir { .. })
+        ));
     }
 
     #[test]
@@ -1280,7 +1530,13 @@ mod tests {
         write_file(&p, 30, true);
         let mut bytes = std::fs::read(&p).unwrap();
         // Flip a byte of the payload [5; 10] of some /b message in the second chunk.
-        let pos = bytes.windows(10).enumerate().filter(|(_, w)| *w == [0xABu8; 10]).nth(15).unwrap().0;
+        let pos = bytes
+            .windows(10)
+            .enumerate()
+            .filter(|(_, w)| *w == [0xABu8; 10])
+            .nth(15)
+            .unwrap()
+            .0;
         bytes[pos] ^= 0xff;
         std::fs::write(&p, &bytes).unwrap();
         let r = inspect_files(&[p], &BTreeMap::new()).unwrap();
@@ -1288,7 +1544,11 @@ mod tests {
         let loss = f.loss.as_ref().expect("loss reported");
         assert_eq!(loss.bad_chunks.len(), 1);
         assert_eq!(loss.bad_chunks[0].messages_lost, 20);
-        assert!(loss.bad_chunks[0].reason.contains("CRC"), "{}", loss.bad_chunks[0].reason);
+        assert!(
+            loss.bad_chunks[0].reason.contains("CRC"),
+            "{}",
+            loss.bad_chunks[0].reason
+        );
         assert_eq!(f.messages, 40);
         assert!(r.lost_anything());
     }

@@ -50,7 +50,11 @@ pub enum RecoverError {
 }
 
 fn io_err<'a>(path: &'a Path, what: &'static str) -> impl FnOnce(io::Error) -> RecoverError + 'a {
-    move |source| RecoverError::Io { path: path.to_path_buf(), what, source }
+    move |source| RecoverError::Io {
+        path: path.to_path_buf(),
+        what,
+        source,
+    }
 }
 
 /// What was done with a file.
@@ -108,7 +112,9 @@ impl RecoverReport {
     /// True when something of the source could not be kept (exit status 3 as `mcap recover`,
     /// 0 otherwise).
     pub fn lost_anything(&self) -> bool {
-        self.bytes_lost > 0 || self.messages_lost > 0 || self.loss.as_ref().is_some_and(Loss::lost_anything)
+        self.bytes_lost > 0
+            || self.messages_lost > 0
+            || self.loss.as_ref().is_some_and(Loss::lost_anything)
     }
 }
 
@@ -125,12 +131,16 @@ fn first_chunk(path: &Path) -> Result<Option<(String, u64)>, RecoverError> {
             return Ok(None);
         }
         let mut head = [0u8; 9 + 32];
-        file.seek(SeekFrom::Start(offset)).map_err(io_err(path, "cannot seek"))?;
-        file.read_exact(&mut head).map_err(io_err(path, "cannot read"))?;
+        file.seek(SeekFrom::Start(offset))
+            .map_err(io_err(path, "cannot seek"))?;
+        file.read_exact(&mut head)
+            .map_err(io_err(path, "cannot read"))?;
         let rec_len = u64::from_le_bytes(head[1..9].try_into().expect("8 bytes"));
         if head[0] == op::CHUNK {
-            let uncompressed = u64::from_le_bytes(head[9 + 16..9 + 24].try_into().expect("8 bytes"));
-            let name_len = u32::from_le_bytes(head[9 + 28..9 + 32].try_into().expect("4 bytes")) as usize;
+            let uncompressed =
+                u64::from_le_bytes(head[9 + 16..9 + 24].try_into().expect("8 bytes"));
+            let name_len =
+                u32::from_le_bytes(head[9 + 28..9 + 32].try_into().expect("4 bytes")) as usize;
             if name_len > 64 {
                 return Ok(None);
             }
@@ -165,7 +175,10 @@ struct Sink {
 
 impl Sink {
     fn fail(&mut self, source: McapError) -> Stop {
-        self.error = Some(RecoverError::Write { path: self.dst.clone(), source });
+        self.error = Some(RecoverError::Write {
+            path: self.dst.clone(),
+            source,
+        });
         Stop
     }
 
@@ -173,7 +186,11 @@ impl Sink {
     fn writer(&mut self) -> Result<&mut Writer<BufWriter<File>>, Stop> {
         if self.writer.is_none() {
             let file = self.file.take().expect("output file opened once");
-            match self.options.clone().create(BufWriter::with_capacity(1 << 20, file)) {
+            match self
+                .options
+                .clone()
+                .create(BufWriter::with_capacity(1 << 20, file))
+            {
                 Ok(w) => self.writer = Some(w),
                 Err(e) => return Err(self.fail(e)),
             }
@@ -188,17 +205,29 @@ impl Sink {
 
 impl ScanVisitor for Sink {
     fn header(&mut self, header: &records::Header) -> Result<(), Stop> {
-        self.options = self.options.clone().profile(header.profile.clone()).library(header.library.clone());
+        self.options = self
+            .options
+            .clone()
+            .profile(header.profile.clone())
+            .library(header.library.clone());
         self.writer().map(|_| ())
     }
     fn schema(&mut self, s: &SchemaInfo) -> Result<(), Stop> {
         self.schemas += 1;
-        let r = self.writer()?.add_schema_with_id(s.id, &s.name, &s.encoding, &s.data);
+        let r = self
+            .writer()?
+            .add_schema_with_id(s.id, &s.name, &s.encoding, &s.data);
         self.check(r)
     }
     fn channel(&mut self, c: &ChannelInfo) -> Result<(), Stop> {
         self.channels += 1;
-        let r = self.writer()?.add_channel_with_id(c.id, c.schema_id, &c.topic, &c.message_encoding, &c.metadata);
+        let r = self.writer()?.add_channel_with_id(
+            c.id,
+            c.schema_id,
+            &c.topic,
+            &c.message_encoding,
+            &c.metadata,
+        );
         self.check(r)
     }
     fn chunk_end(&mut self) -> Result<(), Stop> {
@@ -206,12 +235,23 @@ impl ScanVisitor for Sink {
         let r = self.writer()?.flush();
         self.check(r)
     }
-    fn message(&mut self, _c: &ChannelInfo, header: &records::MessageHeader, data: &[u8]) -> Result<(), Stop> {
+    fn message(
+        &mut self,
+        _c: &ChannelInfo,
+        header: &records::MessageHeader,
+        data: &[u8],
+    ) -> Result<(), Stop> {
         let r = self.writer()?.write_to_known_channel(header, data);
         self.check(r)?;
         self.messages += 1;
-        self.first_ns = Some(self.first_ns.map_or(header.log_time, |t| t.min(header.log_time)));
-        self.last_ns = Some(self.last_ns.map_or(header.log_time, |t| t.max(header.log_time)));
+        self.first_ns = Some(
+            self.first_ns
+                .map_or(header.log_time, |t| t.min(header.log_time)),
+        );
+        self.last_ns = Some(
+            self.last_ns
+                .map_or(header.log_time, |t| t.max(header.log_time)),
+        );
         Ok(())
     }
     fn attachment(&mut self, a: &mcap::Attachment<'_>) -> Result<(), Stop> {
@@ -225,20 +265,30 @@ impl ScanVisitor for Sink {
         self.check(r)
     }
     fn private_record(&mut self, opcode: u8, data: &[u8], in_chunk: bool) -> Result<(), Stop> {
-        let options = if in_chunk { PrivateRecordOptions::IncludeInChunks.into() } else { Default::default() };
+        let options = if in_chunk {
+            PrivateRecordOptions::IncludeInChunks.into()
+        } else {
+            Default::default()
+        };
         let r = self.writer()?.write_private_record(opcode, data, options);
         self.check(r)
     }
 }
 
 fn same_file(a: &Path, b: &Path) -> bool {
-    let Ok(a) = a.canonicalize() else { return false };
+    let Ok(a) = a.canonicalize() else {
+        return false;
+    };
     if let Ok(b) = b.canonicalize() {
         return a == b;
     }
     match (b.parent(), b.file_name()) {
         (Some(dir), Some(name)) => {
-            let dir = if dir.as_os_str().is_empty() { Path::new(".") } else { dir };
+            let dir = if dir.as_os_str().is_empty() {
+                Path::new(".")
+            } else {
+                dir
+            };
             dir.canonicalize().is_ok_and(|d| d.join(name) == a)
         }
         _ => false,
@@ -249,7 +299,9 @@ fn same_file(a: &Path, b: &Path) -> bool {
 /// `dst` (created or overwritten, then fsynced). `dst` must not be `src`.
 pub fn recover_file(src: &Path, dst: &Path) -> Result<RecoverReport, RecoverError> {
     if same_file(src, dst) {
-        return Err(RecoverError::SamePath { path: src.to_path_buf() });
+        return Err(RecoverError::SamePath {
+            path: src.to_path_buf(),
+        });
     }
     let source_finished = tail_footer(src)?.is_some();
     let (compression, chunk_size) = match first_chunk(src)? {
@@ -263,11 +315,18 @@ pub fn recover_file(src: &Path, dst: &Path) -> Result<RecoverReport, RecoverErro
                     None
                 }
             };
-            (c, size.clamp(WriteOptions::DEFAULT_CHUNK_SIZE, MAX_CHUNK_UNCOMPRESSED))
+            (
+                c,
+                size.clamp(WriteOptions::DEFAULT_CHUNK_SIZE, MAX_CHUNK_UNCOMPRESSED),
+            )
         }
         None => (None, WriteOptions::DEFAULT_CHUNK_SIZE),
     };
-    let mut options = WriteOptions::new().compression(compression).chunk_size(Some(chunk_size)).profile("").library("");
+    let mut options = WriteOptions::new()
+        .compression(compression)
+        .chunk_size(Some(chunk_size))
+        .profile("")
+        .library("");
     if matches!(compression, Some(Compression::Zstd)) {
         // The recorder's choice (see the reference notes): level 3, the crate default, is 2-3x slower.
         options = options.compression_level(1);
@@ -303,7 +362,10 @@ pub fn recover_file(src: &Path, dst: &Path) -> Result<RecoverReport, RecoverErro
     let finished = sink.writer().and_then(|w| w.finish().map_err(|_| Stop));
     if finished.is_err() {
         // finish() errors are only I/O of the output.
-        let e = sink.error.take().unwrap_or(RecoverError::Verify { path: dst.to_path_buf(), detail: "finish failed".into() });
+        let e = sink.error.take().unwrap_or(RecoverError::Verify {
+            path: dst.to_path_buf(),
+            detail: "finish failed".into(),
+        });
         let writer = sink.writer.take();
         if let Some(Err(e2)) = writer.map(|mut w| w.finish()) {
             tracing::error!(dst = %dst.display(), error = %e2, "finishing recovered file failed");
@@ -315,7 +377,11 @@ pub fn recover_file(src: &Path, dst: &Path) -> Result<RecoverReport, RecoverErro
     let file = writer
         .into_inner()
         .into_inner()
-        .map_err(|e| RecoverError::Io { path: dst.to_path_buf(), what: "cannot write", source: e.into_error() })?;
+        .map_err(|e| RecoverError::Io {
+            path: dst.to_path_buf(),
+            what: "cannot write",
+            source: e.into_error(),
+        })?;
     file.sync_all().map_err(io_err(dst, "cannot fsync"))?;
     let bytes_out = file.metadata().map_err(io_err(dst, "cannot stat"))?.len();
 
@@ -362,7 +428,10 @@ pub fn recover_file(src: &Path, dst: &Path) -> Result<RecoverReport, RecoverErro
 }
 
 /// The Statistics record of a finished file, read from its summary section.
-fn summary_statistics(path: &Path, footer: &records::Footer) -> Result<Option<records::Statistics>, RecoverError> {
+fn summary_statistics(
+    path: &Path,
+    footer: &records::Footer,
+) -> Result<Option<records::Statistics>, RecoverError> {
     use std::io::{Read, Seek, SeekFrom};
     if footer.summary_start == 0 {
         return Ok(None);
@@ -374,8 +443,10 @@ fn summary_statistics(path: &Path, footer: &records::Footer) -> Result<Option<re
         return Ok(None);
     }
     let mut summary = vec![0u8; (end - footer.summary_start) as usize];
-    file.seek(SeekFrom::Start(footer.summary_start)).map_err(io_err(path, "cannot seek"))?;
-    file.read_exact(&mut summary).map_err(io_err(path, "cannot read"))?;
+    file.seek(SeekFrom::Start(footer.summary_start))
+        .map_err(io_err(path, "cannot seek"))?;
+    file.read_exact(&mut summary)
+        .map_err(io_err(path, "cannot read"))?;
     for record in mcap::read::LinearReader::sans_magic(&summary) {
         match record {
             Ok(Record::Statistics(s)) => return Ok(Some(s)),
@@ -388,18 +459,31 @@ fn summary_statistics(path: &Path, footer: &records::Footer) -> Result<Option<re
 
 /// Checks that a recovered file is finished, reads completely and holds the expected messages.
 fn verify(path: &Path, expected_messages: u64) -> Result<(), RecoverError> {
-    let fail = |detail: String| RecoverError::Verify { path: path.to_path_buf(), detail };
+    let fail = |detail: String| RecoverError::Verify {
+        path: path.to_path_buf(),
+        detail,
+    };
     let footer = tail_footer(path)?.ok_or_else(|| fail("no footer".into()))?;
     let scan = scan_file(path, &mut NoVisitor)?;
     if let Some(loss) = &scan.loss {
-        return Err(fail(format!("re-read stopped at offset {}: {}", loss.stopped_at, loss.reason)));
+        return Err(fail(format!(
+            "re-read stopped at offset {}: {}",
+            loss.stopped_at, loss.reason
+        )));
     }
     if scan.messages != expected_messages {
-        return Err(fail(format!("re-read {} messages, wrote {expected_messages}", scan.messages)));
+        return Err(fail(format!(
+            "re-read {} messages, wrote {expected_messages}",
+            scan.messages
+        )));
     }
-    let stats = summary_statistics(path, &footer)?.ok_or_else(|| fail("no statistics in summary".into()))?;
+    let stats = summary_statistics(path, &footer)?
+        .ok_or_else(|| fail("no statistics in summary".into()))?;
     if stats.message_count != expected_messages {
-        return Err(fail(format!("statistics count {} messages, wrote {expected_messages}", stats.message_count)));
+        return Err(fail(format!(
+            "statistics count {} messages, wrote {expected_messages}",
+            stats.message_count
+        )));
     }
     Ok(())
 }
@@ -411,10 +495,16 @@ fn verify(path: &Path, expected_messages: u64) -> Result<(), RecoverError> {
 pub fn recover_session(dir: &Path) -> Result<Vec<(PathBuf, RecoverReport)>, RecoverError> {
     let mut reports = Vec::new();
     for path in session_files(dir)? {
-        let name = path.file_name().expect("listed files have names").to_string_lossy().into_owned();
+        let name = path
+            .file_name()
+            .expect("listed files have names")
+            .to_string_lossy()
+            .into_owned();
         if let Some(footer) = tail_footer(&path)? {
             let stats = summary_statistics(&path, &footer)?;
-            let bytes = std::fs::metadata(&path).map_err(io_err(&path, "cannot stat"))?.len();
+            let bytes = std::fs::metadata(&path)
+                .map_err(io_err(&path, "cannot stat"))?
+                .len();
             let s = stats.unwrap_or_default();
             let has = s.message_count > 0;
             let p = path.to_string_lossy().into_owned();
@@ -429,7 +519,11 @@ pub fn recover_session(dir: &Path) -> Result<Vec<(PathBuf, RecoverReport)>, Reco
                     messages_kept: s.message_count,
                     first_ns: has.then_some(s.message_start_time),
                     last_ns: has.then_some(s.message_end_time),
-                    span_s: if has { (s.message_end_time.saturating_sub(s.message_start_time)) as f64 * 1e-9 } else { 0.0 },
+                    span_s: if has {
+                        (s.message_end_time.saturating_sub(s.message_start_time)) as f64 * 1e-9
+                    } else {
+                        0.0
+                    },
                     schemas: u64::from(s.schema_count),
                     channels: u64::from(s.channel_count),
                     attachments: u64::from(s.attachment_count),
@@ -447,17 +541,23 @@ pub fn recover_session(dir: &Path) -> Result<Vec<(PathBuf, RecoverReport)>, Reco
         let tmp = path.with_file_name(format!("{name}.recovering"));
         let kept = path.with_file_name(format!("{name}.unfinished"));
         if kept.exists() {
-            return Err(RecoverError::Exists { path: kept, src: path });
+            return Err(RecoverError::Exists {
+                path: kept,
+                src: path,
+            });
         }
         let mut report = recover_file(&path, &tmp)?;
         verify(&tmp, report.messages_kept)?;
         std::fs::rename(&path, &kept).map_err(io_err(&path, "cannot rename the original"))?;
-        std::fs::rename(&tmp, &path).map_err(io_err(&tmp, "cannot rename the recovered file into place"))?;
+        std::fs::rename(&tmp, &path)
+            .map_err(io_err(&tmp, "cannot rename the recovered file into place"))?;
         File::open(dir)
             .and_then(|d| d.sync_all())
             .map_err(io_err(dir, "cannot fsync the directory"))?;
         report.dst = path.to_string_lossy().into_owned();
-        report.action = RecoverAction::Replaced { original_kept_as: kept.to_string_lossy().into_owned() };
+        report.action = RecoverAction::Replaced {
+            original_kept_as: kept.to_string_lossy().into_owned(),
+        };
         reports.push((path, report));
     }
     Ok(reports)
@@ -468,16 +568,44 @@ mod tests {
     use super::*;
     use std::collections::BTreeMap;
 
-    fn write_unfinished(path: &Path, compression: Option<Compression>, flushed: u32, unflushed: u32) {
+    fn write_unfinished(
+        path: &Path,
+        compression: Option<Compression>,
+        flushed: u32,
+        unflushed: u32,
+    ) {
         let file = BufWriter::new(File::create(path).unwrap());
-        let mut w = WriteOptions::new().profile("ros2").library("test-lib").compression(compression).create(file).unwrap();
-        let schema = w.add_schema("sensor_msgs/msg/Imu", "ros2msg", b"# imu").unwrap();
-        let meta = BTreeMap::from([("offered_qos_profiles".to_string(), "- history: 1".to_string())]);
+        let mut w = WriteOptions::new()
+            .profile("ros2")
+            .library("test-lib")
+            .compression(compression)
+            .create(file)
+            .unwrap();
+        let schema = w
+            .add_schema("sensor_msgs/msg/Imu", "ros2msg", b"# imu")
+            .unwrap();
+        let meta = BTreeMap::from([(
+            "offered_qos_profiles".to_string(),
+            "- history: 1".to_string(),
+        )]);
         let ch = w.add_channel(schema, "/imu", "cdr", &meta).unwrap();
-        w.write_metadata(&records::Metadata { name: "rosbag2".into(), metadata: BTreeMap::new() }).unwrap();
+        w.write_metadata(&records::Metadata {
+            name: "rosbag2".into(),
+            metadata: BTreeMap::new(),
+        })
+        .unwrap();
         for i in 0..flushed + unflushed {
             let t = 10 + u64::from(i) * 1000;
-            w.write_to_known_channel(&records::MessageHeader { channel_id: ch, sequence: i, log_time: t, publish_time: t }, &[7u8; 100]).unwrap();
+            w.write_to_known_channel(
+                &records::MessageHeader {
+                    channel_id: ch,
+                    sequence: i,
+                    log_time: t,
+                    publish_time: t,
+                },
+                &[7u8; 100],
+            )
+            .unwrap();
             if i + 1 == flushed / 2 || i + 1 == flushed {
                 w.flush().unwrap();
             }
@@ -488,7 +616,11 @@ mod tests {
     #[test]
     fn recovers_flushed_messages_keeping_metadata_and_compression() {
         let dir = tempfile::tempdir().unwrap();
-        for (compression, name) in [(None, "none"), (Some(Compression::Zstd), "zstd"), (Some(Compression::Lz4), "lz4")] {
+        for (compression, name) in [
+            (None, "none"),
+            (Some(Compression::Zstd), "zstd"),
+            (Some(Compression::Lz4), "lz4"),
+        ] {
             let src = dir.path().join(format!("{name}.mcap"));
             let dst = dir.path().join(format!("{name}-rec.mcap"));
             write_unfinished(&src, compression, 40, 5);
@@ -502,9 +634,18 @@ mod tests {
             assert_eq!(summary.stats.as_ref().unwrap().message_count, 40);
             let ch = summary.channels.values().next().unwrap();
             assert_eq!(ch.metadata["offered_qos_profiles"], "- history: 1");
-            assert_eq!(summary.chunk_indexes[0].compression, if name == "none" { "" } else { name });
+            assert_eq!(
+                summary.chunk_indexes[0].compression,
+                if name == "none" { "" } else { name }
+            );
             let scan = scan_file(&dst, &mut NoVisitor).unwrap();
-            assert_eq!(scan.header.unwrap(), records::Header { profile: "ros2".into(), library: "test-lib".into() });
+            assert_eq!(
+                scan.header.unwrap(),
+                records::Header {
+                    profile: "ros2".into(),
+                    library: "test-lib".into()
+                }
+            );
             assert_eq!(scan.metadata, ["rosbag2"]);
             assert!(scan.finished && scan.loss.is_none());
         }
@@ -515,7 +656,10 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let src = dir.path().join("a.mcap");
         write_unfinished(&src, None, 4, 0);
-        assert!(matches!(recover_file(&src, &src), Err(RecoverError::SamePath { .. })));
+        assert!(matches!(
+            recover_file(&src, &src),
+            Err(RecoverError::SamePath { .. })
+        ));
     }
 
     #[test]
@@ -525,9 +669,20 @@ mod tests {
         write_unfinished(&unfinished, None, 20, 3);
         let finished = dir.path().join("cam0.mcap");
         {
-            let mut w = WriteOptions::new().create(BufWriter::new(File::create(&finished).unwrap())).unwrap();
+            let mut w = WriteOptions::new()
+                .create(BufWriter::new(File::create(&finished).unwrap()))
+                .unwrap();
             let ch = w.add_channel(0, "/c", "cdr", &BTreeMap::new()).unwrap();
-            w.write_to_known_channel(&records::MessageHeader { channel_id: ch, sequence: 1, log_time: 5, publish_time: 5 }, &[1]).unwrap();
+            w.write_to_known_channel(
+                &records::MessageHeader {
+                    channel_id: ch,
+                    sequence: 1,
+                    log_time: 5,
+                    publish_time: 5,
+                },
+                &[1],
+            )
+            .unwrap();
             w.finish().unwrap();
         }
         let before = std::fs::read(&unfinished).unwrap();
@@ -535,16 +690,27 @@ mod tests {
         assert_eq!(reports.len(), 2);
         assert_eq!(reports[0].1.action, RecoverAction::LeftAlone);
         assert_eq!(reports[0].1.messages_kept, 1);
-        assert!(matches!(reports[1].1.action, RecoverAction::Replaced { .. }));
+        assert!(matches!(
+            reports[1].1.action,
+            RecoverAction::Replaced { .. }
+        ));
         assert_eq!(reports[1].1.messages_kept, 20);
-        assert_eq!(std::fs::read(dir.path().join("imu.mcap.unfinished")).unwrap(), before);
+        assert_eq!(
+            std::fs::read(dir.path().join("imu.mcap.unfinished")).unwrap(),
+            before
+        );
         assert!(tail_footer(&unfinished).unwrap().is_some());
         assert!(!dir.path().join("imu.mcap.recovering").exists());
         // Second run: everything finished now.
         let again = recover_session(dir.path()).unwrap();
-        assert!(again.iter().all(|(_, r)| r.action == RecoverAction::LeftAlone));
+        assert!(again
+            .iter()
+            .all(|(_, r)| r.action == RecoverAction::LeftAlone));
         // A leftover `.unfinished` blocks a new recovery of the same name instead of clobbering it.
         write_unfinished(&unfinished, None, 4, 1);
-        assert!(matches!(recover_session(dir.path()), Err(RecoverError::Exists { .. })));
+        assert!(matches!(
+            recover_session(dir.path()),
+            Err(RecoverError::Exists { .. })
+        ));
     }
 }
