@@ -286,16 +286,16 @@ pub fn tail_footer(path: &Path) -> Result<Option<records::Footer>, InspectError>
     }
 }
 
-/// One decoded chunk: its records, copied into one arena, in order.
-struct ChunkRecords {
-    header: records::ChunkHeader,
-    arena: Vec<u8>,
-    records: Vec<(u8, std::ops::Range<usize>)>,
-}
-
 /// Decodes the body of a chunk record completely (decompression, CRC, record framing) before any
 /// of its records is used. On failure returns the reason and how many messages were counted.
-fn decode_chunk(body: &[u8], validate_crc: bool) -> Result<ChunkRecords, (String, u64)> {
+fn decode_chunk(
+    body: &[u8],
+    validate_crc: bool,
+    arena: &mut Vec<u8>,
+    recs: &mut Vec<(u8, std::ops::Range<usize>)>,
+) -> Result<records::ChunkHeader, (String, u64)> {
+    arena.clear();
+    recs.clear();
     let header = match mcap::parse_record(op::CHUNK, body) {
         Ok(Record::Chunk { header, .. }) => header,
         Ok(_) => unreachable!("parse_record(CHUNK) returns a chunk"),
@@ -319,6 +319,10 @@ fn decode_chunk(body: &[u8], validate_crc: bool) -> Result<ChunkRecords, (String
             0,
         ));
     }
+    // Feed the chunk without any bytes after its records (padding), so that a corrupt record
+    // length inside an uncompressed chunk meets the end of input instead of reading on.
+    let header_len = 40 + header.compression.len();
+    let body = &body[..header_len + header.compressed_size as usize];
     // A second sans-io reader, fed just this chunk record, does the decompression and checks the
     // CRC of the whole chunk before yielding its first record (prevalidate).
     let limit =
@@ -335,8 +339,6 @@ fn decode_chunk(body: &[u8], validate_crc: bool) -> Result<ChunkRecords, (String
     prefix[1..].copy_from_slice(&(body.len() as u64).to_le_bytes());
     let total = prefix.len() + body.len();
     let mut fed = 0usize;
-    let mut arena = Vec::with_capacity(usize::try_from(header.uncompressed_size).unwrap_or(0));
-    let mut recs = Vec::new();
     let mut messages = 0u64;
     while let Some(event) = reader.next_event() {
         match event {
@@ -378,8 +380,9 @@ fn decode_chunk(body: &[u8], validate_crc: bool) -> Result<ChunkRecords, (String
             }
             Err(e @ McapError::BadChunkCrc { .. }) => {
                 // Count what the damaged chunk held, to report it as lost.
-                let counted = match decode_chunk(body, false) {
-                    Ok(c) => c.records.iter().filter(|r| r.0 == op::MESSAGE).count() as u64,
+                let (mut a, mut r) = (Vec::new(), Vec::new());
+                let counted = match decode_chunk(body, false, &mut a, &mut r) {
+                    Ok(_) => r.iter().filter(|x| x.0 == op::MESSAGE).count() as u64,
                     Err((_, n)) => n,
                 };
                 return Err((e.to_string(), counted));
@@ -387,11 +390,7 @@ fn decode_chunk(body: &[u8], validate_crc: bool) -> Result<ChunkRecords, (String
             Err(e) => return Err((e.to_string(), messages)),
         }
     }
-    Ok(ChunkRecords {
-        header,
-        arena,
-        records: recs,
-    })
+    Ok(header)
 }
 
 /// Checks what `parse_record` would slice for an attachment, which it does not check itself.
@@ -419,6 +418,9 @@ struct Scanner<'v, V: ScanVisitor> {
     scan: FileScan,
     loss: Loss,
     in_summary: bool,
+    /// Decoded records of the current chunk (reused from chunk to chunk).
+    arena: Vec<u8>,
+    recs: Vec<(u8, std::ops::Range<usize>)>,
 }
 
 impl<V: ScanVisitor> Scanner<'_, V> {
@@ -619,8 +621,10 @@ impl<V: ScanVisitor> Scanner<'_, V> {
     fn chunk(&mut self, offset: u64, body: &[u8]) -> Result<(), Stop> {
         self.scan.chunks += 1;
         let bytes = OPCODE_LEN_SIZE + body.len() as u64;
-        let decoded = match decode_chunk(body, true) {
-            Ok(d) => d,
+        let mut arena = std::mem::take(&mut self.arena);
+        let mut recs = std::mem::take(&mut self.recs);
+        let header = match decode_chunk(body, true, &mut arena, &mut recs) {
+            Ok(h) => h,
             Err((reason, messages_lost)) => {
                 tracing::warn!(path = %self.scan.path.display(), offset, %reason, messages_lost, "chunk discarded");
                 self.loss.messages_lost += messages_lost;
@@ -630,17 +634,18 @@ impl<V: ScanVisitor> Scanner<'_, V> {
                     messages_lost,
                     reason,
                 });
+                (self.arena, self.recs) = (arena, recs);
                 return Ok(());
             }
         };
         *self
             .scan
             .chunk_compression
-            .entry(decoded.header.compression.clone())
+            .entry(header.compression.clone())
             .or_insert(0) += 1;
-        self.visitor.chunk_start(offset, &decoded.header)?;
-        for (opcode, range) in &decoded.records {
-            let data = &decoded.arena[range.clone()];
+        self.visitor.chunk_start(offset, &header)?;
+        for (opcode, range) in &recs {
+            let data = &arena[range.clone()];
             let parsed = match *opcode {
                 op::SCHEMA | op::CHANNEL | op::MESSAGE => mcap::parse_record(*opcode, data),
                 o if o >= 0x80 => {
@@ -673,6 +678,8 @@ impl<V: ScanVisitor> Scanner<'_, V> {
                 }
             }
         }
+        // Kept for the next chunk: no allocation (and page faults) per chunk.
+        (self.arena, self.recs) = (arena, recs);
         self.visitor.chunk_end()
     }
 }
@@ -760,6 +767,8 @@ pub fn scan_file<V: ScanVisitor>(path: &Path, visitor: &mut V) -> Result<FileSca
         },
         loss: Loss::default(),
         in_summary: false,
+        arena: Vec::new(),
+        recs: Vec::new(),
     };
     let mut reader = LinearReader::new_with_options(
         LinearReaderOptions::default()
@@ -1551,6 +1560,41 @@ mod tests {
         );
         assert_eq!(f.messages, 40);
         assert!(r.lost_anything());
+    }
+
+    fn raw_record(opcode: u8, body: &[u8]) -> Vec<u8> {
+        let mut v = vec![opcode];
+        v.extend_from_slice(&(body.len() as u64).to_le_bytes());
+        v.extend_from_slice(body);
+        v
+    }
+
+    #[test]
+    fn corrupt_record_length_inside_padded_chunk_is_a_bad_chunk() {
+        // An uncompressed chunk without CRC whose message claims more bytes than the chunk holds,
+        // followed (inside the chunk record) by padding: must be refused, not read into the padding.
+        let mut inner = raw_record(op::MESSAGE, &[0u8; 30]);
+        inner[1..9].copy_from_slice(&100u64.to_le_bytes());
+        let mut chunk = Vec::new();
+        for v in [0u64, 0, inner.len() as u64] {
+            chunk.extend_from_slice(&v.to_le_bytes());
+        }
+        chunk.extend_from_slice(&0u32.to_le_bytes()); // no CRC
+        chunk.extend_from_slice(&0u32.to_le_bytes()); // compression ""
+        chunk.extend_from_slice(&(inner.len() as u64).to_le_bytes());
+        chunk.extend_from_slice(&inner);
+        chunk.extend_from_slice(&[0xAB; 200]);
+        let mut file = mcap::MAGIC.to_vec();
+        file.extend(raw_record(op::HEADER, &[0u8; 8]));
+        file.extend(raw_record(op::CHUNK, &chunk));
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("pad.mcap");
+        std::fs::write(&p, &file).unwrap();
+        let scan = scan_file(&p, &mut NoVisitor).unwrap();
+        let loss = scan.loss.unwrap();
+        assert_eq!(loss.bad_chunks.len(), 1, "{loss:?}");
+        assert_eq!(loss.stopped_at, file.len() as u64);
+        assert_eq!(scan.messages, 0);
     }
 
     #[test]
