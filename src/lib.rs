@@ -6,6 +6,7 @@
 
 pub mod geom;
 pub mod sample;
+pub mod session;
 pub mod sim;
 pub mod session;
 pub mod timefmt;
