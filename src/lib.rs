@@ -8,7 +8,6 @@ pub mod geom;
 pub mod sample;
 pub mod session;
 pub mod sim;
-pub mod session;
 pub mod timefmt;
 pub mod geodesy;
 pub mod timesync;

@@ -1,0 +1,429 @@
+//! `sensorbox sim`: the simulated sensor box recording a session.
+//!
+//! Every device is a source of timed samples on its own clock; the sources are merged by host
+//! receive time, as they would reach a live recorder, and written through the same
+//! [`DeviceWriter`] the daemon uses. Camera frames are rendered on one thread per camera ahead
+//! of the writer (bounded queues), so rendering overlaps writing.
+
+use std::cmp::Reverse;
+use std::collections::{BTreeMap, BinaryHeap, HashMap};
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use crossbeam_channel::{bounded, Receiver};
+use tracing::info;
+
+use super::camera::{D435Frames, D435Profile, D435Sim};
+use super::layout::VineyardLayout;
+use super::rng::Rng;
+use super::scene::Vineyard;
+use super::sensors::{self, DeviceClock, SimMeasurement};
+use super::trajectory::{Trajectory, TrajectoryParams};
+use crate::config::{BoxConfig, DeviceConfig, DeviceKind, SimProfile};
+use crate::geom::{Pose, Quat};
+use crate::sample::*;
+use crate::session::manifest::{DeviceInfo, Manifest, StreamInfo};
+use crate::session::recording::{Recording, RecordingError};
+use crate::session::ros2::encode::StaticTransform;
+use crate::session::ros2::Qos;
+use crate::session::writer::{DeviceWriter, StreamDef, WriterError};
+use crate::timesync::StampEstimator;
+
+#[derive(Debug, Clone)]
+pub struct SimOptions {
+    pub out_root: PathBuf,
+    pub name: String,
+    /// Seconds to record; `None` drives the whole loop.
+    pub duration: Option<f64>,
+    pub config: BoxConfig,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    #[error(transparent)]
+    Recording(#[from] RecordingError),
+    #[error(transparent)]
+    Writer(#[from] WriterError),
+    #[error("device {0}: kind {1} is a real device; the simulator runs only sim-* kinds")]
+    RealDevice(String, &'static str),
+    #[error("duration {0} s: must be positive")]
+    Duration(f64),
+}
+
+/// A batch of samples that reach the host together (a camera's frameset, one IMU packet).
+struct Arrival {
+    host: HostTime,
+    samples: Vec<Sample>,
+}
+
+type Source = Box<dyn Iterator<Item = Arrival> + Send>;
+
+/// The session clock of a simulated run: realtime and monotonic readings at true time 0.
+#[derive(Debug, Clone, Copy)]
+struct SimClock {
+    start: HostTime,
+}
+
+impl SimClock {
+    fn host(&self, t: f64) -> HostTime {
+        let d = (t * 1e9).round() as i64;
+        HostTime { mono_ns: (self.start.mono_ns as i64 + d) as u64, real_ns: (self.start.real_ns as i64 + d) as u64 }
+    }
+}
+
+/// The optical frame of a camera stream in its `<cam>_link` frame (x forward, y left, z up):
+/// z forward, x right, y down.
+pub fn optical_in_link() -> Quat {
+    Quat::from_euler(-std::f64::consts::FRAC_PI_2, 0.0, -std::f64::consts::FRAC_PI_2)
+}
+
+fn arc(s: &str) -> Arc<str> {
+    Arc::from(s)
+}
+
+/// What a device contributes to the manifest and to its file.
+struct DevicePlan {
+    name: String,
+    info: DeviceInfo,
+    streams: Vec<(StreamDef, StreamInfo)>,
+    frames: Vec<StaticTransform>,
+}
+
+fn stream(topic: &str, ty: &str, qos: Qos, device: &str, frame: &str, rate: f64, domain: TimeDomain) -> (StreamDef, StreamInfo) {
+    (
+        StreamDef::new(topic, ty, qos),
+        StreamInfo {
+            device: device.into(),
+            ros_type: ty.into(),
+            frame_id: frame.into(),
+            nominal_rate_hz: rate,
+            time_domain: domain,
+            messages: 0,
+        },
+    )
+}
+
+fn base_info(d: &DeviceConfig, model: &str) -> DeviceInfo {
+    DeviceInfo {
+        kind: d.kind.as_str().into(),
+        model: model.into(),
+        serial: d.serial.clone().unwrap_or_default(),
+        firmware: format!("sensorbox-sim {}", env!("CARGO_PKG_VERSION")),
+        files: Vec::new(),
+        extrinsics: d.mount.pose(),
+        intrinsics: BTreeMap::new(),
+        depth_scale: None,
+        details: BTreeMap::new(),
+        drops_source: 0,
+        drops_queue: 0,
+    }
+}
+
+const IMU_RATE: f64 = 400.0;
+const MAG_RATE: f64 = 100.0;
+const T265_RATE: f64 = 200.0;
+const GNSS_RATE: f64 = 10.0;
+const TRUTH_RATE: f64 = 100.0;
+
+/// Camera stream names in realsense-ros order.
+const CAMERA_STREAMS: [&str; 4] = ["color", "depth", "infra1", "infra2"];
+
+fn camera_topics(cam: &str, s: &str) -> (String, String) {
+    let image = match s {
+        "color" => format!("/{cam}/color/image_raw"),
+        other => format!("/{cam}/{other}/image_rect_raw"),
+    };
+    (image, format!("/{cam}/{s}/camera_info"))
+}
+
+fn plan_device(d: &DeviceConfig, profile: &D435Profile) -> Result<DevicePlan, SimError> {
+    let name = d.name.as_str();
+    let link = format!("{name}_link");
+    let mut frames = vec![StaticTransform { parent: "sb".into(), child: link.clone(), pose: d.mount.pose() }];
+    let mut streams = Vec::new();
+    let info = match d.kind {
+        DeviceKind::SimD435 => {
+            let mut info = base_info(d, "Intel RealSense D435");
+            info.depth_scale = Some(profile.depth_scale);
+            for s in CAMERA_STREAMS {
+                let k = profile.intrinsics(s);
+                let frame = format!("{name}_{s}_optical_frame");
+                let pose = profile.stream_pose_in_link(s);
+                frames.push(StaticTransform { parent: link.clone(), child: frame.clone(), pose: Pose::new(pose.translation, pose.rotation) });
+                let (image, cinfo) = camera_topics(name, s);
+                streams.push(stream(&image, "sensor_msgs/msg/Image", Qos::SensorData, name, &frame, profile.fps, TimeDomain::Device));
+                streams.push(stream(&cinfo, "sensor_msgs/msg/CameraInfo", Qos::SensorData, name, &frame, profile.fps, TimeDomain::Device));
+                info.intrinsics.insert(s.to_string(), k);
+            }
+            info.details.insert("profile".into(), profile.name.to_string());
+            info.details.insert("usb_type".into(), "3.2 (simulated)".into());
+            info
+        }
+        DeviceKind::SimT265 => {
+            let frame = format!("{name}_pose_frame");
+            frames[0].child = frame.clone();
+            streams.push(stream(&format!("/{name}/odom/sample"), "nav_msgs/msg/Odometry", Qos::Reliable, name, &format!("{name}_odom_frame"), T265_RATE, TimeDomain::Device));
+            base_info(d, "Intel RealSense T265")
+        }
+        DeviceKind::SimMti300 => {
+            streams.push(stream("/imu/data", "sensor_msgs/msg/Imu", Qos::Reliable, name, &link, IMU_RATE, TimeDomain::Device));
+            streams.push(stream("/imu/mag", "sensor_msgs/msg/MagneticField", Qos::Reliable, name, &link, MAG_RATE, TimeDomain::Device));
+            let mut info = base_info(d, "Xsens MTi-300-2A8G4");
+            info.details.insert("baud".into(), d.baud.unwrap_or(460_800).to_string());
+            info
+        }
+        DeviceKind::SimZedF9p => {
+            streams.push(stream("/gnss/fix", "sensor_msgs/msg/NavSatFix", Qos::Reliable, name, &link, GNSS_RATE, TimeDomain::Gnss));
+            base_info(d, "u-blox ZED-F9P")
+        }
+        DeviceKind::SimGroundTruth => {
+            frames.clear();
+            streams.push(stream("/ground_truth/odom", "nav_msgs/msg/Odometry", Qos::Reliable, name, "w", TRUTH_RATE, TimeDomain::Host));
+            base_info(d, "simulator ground truth")
+        }
+        other => return Err(SimError::RealDevice(d.name.clone(), other.as_str())),
+    };
+    Ok(DevicePlan { name: name.to_string(), info, streams, frames })
+}
+
+/// Turns motion-sensor measurements into arrivals on the host.
+fn measurement_source(ms: Vec<SimMeasurement>, topic: &str, frame: &str, clock: SimClock) -> Source {
+    let (topic, frame) = (StreamId::new(topic), arc(frame));
+    Box::new(ms.into_iter().map(move |m| {
+        let host = clock.host(m.true_t + m.latency_s);
+        let device_time = match m.device_time.domain {
+            // Ground truth is stamped with the exact time on the session clock.
+            TimeDomain::Host => DeviceTime { domain: TimeDomain::Host, ns: clock.host(m.true_t).real_ns as i64 },
+            _ => m.device_time,
+        };
+        Arrival {
+            host,
+            samples: vec![Sample { stream: topic.clone(), seq: m.seq, device_time, host_time: host, stamp_ns: 0, frame_id: frame.clone(), payload: m.payload }],
+        }
+    }))
+}
+
+/// Merges two sources by host time (the IMU's data and magnetometer share one port).
+fn merge(a: Source, b: Source) -> Source {
+    let mut a = a.peekable();
+    let mut b = b.peekable();
+    Box::new(std::iter::from_fn(move || match (a.peek(), b.peek()) {
+        (Some(x), Some(y)) => if x.host.real_ns <= y.host.real_ns { a.next() } else { b.next() },
+        (Some(_), None) => a.next(),
+        (None, Some(_)) => b.next(),
+        (None, None) => None,
+    }))
+}
+
+/// A camera rendering its framesets on its own thread, `queue` framesets ahead of the writer.
+#[allow(clippy::too_many_arguments)]
+fn camera_source(
+    name: &str,
+    profile: D435Profile,
+    mount: Pose,
+    scene: Arc<Vineyard>,
+    traj: Arc<Trajectory>,
+    clock: SimClock,
+    drop_p: f64,
+    mut rng: Rng,
+) -> Source {
+    let (tx, rx) = bounded::<Arrival>(2);
+    let name = name.to_string();
+    std::thread::Builder::new()
+        .name(format!("render-{name}"))
+        .spawn(move || {
+            let dev_clock = DeviceClock::random(&mut rng, 30.0);
+            let mut cam = D435Sim::new(profile.clone(), rng.fork("render"));
+            let topics: Vec<(StreamId, StreamId, Arc<str>, Arc<Intrinsics>)> = CAMERA_STREAMS
+                .iter()
+                .map(|s| {
+                    let (i, c) = camera_topics(&name, s);
+                    (StreamId::new(&i), StreamId::new(&c), arc(&format!("{name}_{s}_optical_frame")), Arc::new(profile.intrinsics(s)))
+                })
+                .collect();
+            let depth_optical = mount.compose(&profile.stream_pose_in_link("depth"));
+            // Colour and stereo sensors free-run on the camera's clock, a few ms apart.
+            let color_phase = rng.range(0.0005, 0.003);
+            let period = 1.0 / profile.fps;
+            let first = rng.range(0.0, period);
+            for k in 0u64.. {
+                let t = dev_clock.true_time(dev_clock.offset_s + first + k as f64 * period);
+                if t > traj.duration() {
+                    break;
+                }
+                let drop_stereo = rng.chance(drop_p);
+                let drop_color = rng.chance(drop_p);
+                if drop_stereo && drop_color {
+                    continue;
+                }
+                let truth = traj.at(t);
+                let world_from_depth = Pose::new(truth.position, truth.orientation).compose(&depth_optical);
+                let frames: D435Frames = cam.render(&scene, &world_from_depth, t);
+                // USB 3 transfer of ~3 MB plus librealsense's processing: 15-35 ms.
+                let latency = 0.015 + rng.range(0.0, 0.02);
+                let host = clock.host(t + latency);
+                let mut samples = Vec::with_capacity(8);
+                let images = [
+                    (0, !drop_color, color_phase, frames.color, PixelFormat::Rgb8),
+                    (1, !drop_stereo, 0.0, frames.depth_bytes(), PixelFormat::Z16),
+                    (2, !drop_stereo, 0.0, frames.ir1, PixelFormat::Y8),
+                    (3, !drop_stereo, 0.0, frames.ir2, PixelFormat::Y8),
+                ];
+                for (i, keep, phase, data, format) in images {
+                    if !keep {
+                        continue;
+                    }
+                    let (ref image_topic, ref info_topic, ref frame, ref k_info) = topics[i];
+                    let device_time = DeviceTime { domain: TimeDomain::Device, ns: dev_clock.device_ns(t + phase) };
+                    let image = Image { width: k_info.width, height: k_info.height, format, step: k_info.width * format.bytes_per_pixel(), data: Arc::from(data) };
+                    for (stream, payload) in [(image_topic, Payload::Image(image)), (info_topic, Payload::CameraInfo(k_info.clone()))] {
+                        samples.push(Sample { stream: stream.clone(), seq: k, device_time, host_time: host, stamp_ns: 0, frame_id: frame.clone(), payload });
+                    }
+                }
+                if tx.send(Arrival { host, samples }).is_err() {
+                    return; // the writer stopped
+                }
+            }
+        })
+        .expect("spawn render thread");
+    Box::new(ReceiverIter(rx))
+}
+
+struct ReceiverIter(Receiver<Arrival>);
+impl Iterator for ReceiverIter {
+    type Item = Arrival;
+    fn next(&mut self) -> Option<Arrival> {
+        self.0.recv().ok()
+    }
+}
+
+/// What a run produced.
+#[derive(Debug)]
+pub struct SimOutcome {
+    pub session_dir: PathBuf,
+    pub manifest: Manifest,
+    pub duration: f64,
+}
+
+pub fn run(opts: &SimOptions) -> Result<SimOutcome, SimError> {
+    let cfg = &opts.config;
+    let sim = &cfg.sim;
+    let root = Rng::new(sim.seed);
+    let layout = VineyardLayout::paper_block(&mut root.fork("layout"));
+    let params = TrajectoryParams { speed: sim.speed, ..TrajectoryParams::default() };
+    let duration = match opts.duration {
+        Some(d) if d <= 0.0 || !d.is_finite() => return Err(SimError::Duration(d)),
+        Some(d) => d,
+        None => f64::INFINITY,
+    };
+    let traj = Arc::new(Trajectory::generate(&layout, &params, duration));
+    let duration = traj.duration();
+    let profile = match sim.profile {
+        SimProfile::Full => D435Profile::full(),
+        SimProfile::Small => D435Profile::small(),
+    };
+    info!(seed = sim.seed, duration_s = duration, loop_m = traj.loop_length, profile = profile.name, "simulating the vineyard loop");
+    let scene = Arc::new(Vineyard::new(&layout, &mut root.fork("scene")));
+
+    let mut manifest = Manifest::default();
+    manifest.session.simulated = true;
+    manifest.session.seed = Some(sim.seed);
+    manifest.config = toml::Table::try_from(cfg).unwrap_or_default();
+    let mut plans = Vec::new();
+    for d in &cfg.devices {
+        let plan = plan_device(d, &profile)?;
+        manifest.devices.insert(plan.name.clone(), plan.info.clone());
+        for (def, info) in &plan.streams {
+            manifest.streams.insert(def.topic.clone(), info.clone());
+        }
+        manifest.frames.extend(plan.frames.iter().cloned());
+        plans.push(plan);
+    }
+    let start = HostTime::now();
+    let clock = SimClock { start };
+    let mut recording = Recording::create(&opts.out_root, &opts.name, "", "sensorbox sim", start, manifest)?;
+    recording.manifest.config.insert("sim_layout".into(), toml::Value::try_from(&layout).unwrap_or(toml::Value::Boolean(false)));
+
+    let mut writers = Vec::new();
+    let mut sources: Vec<Source> = Vec::new();
+    let schedule = sensors::rtk_schedule(duration);
+    for (plan, d) in plans.iter().zip(&cfg.devices) {
+        let opts_w = cfg.recording.writer_options(d.compression);
+        let defs = plan.streams.iter().map(|(s, _)| s.clone()).collect();
+        writers.push(DeviceWriter::create(&recording.dir, &plan.name, opts_w, defs, plan.frames.clone())?);
+        let mount = d.mount.pose();
+        let mut rng = root.fork(&d.name);
+        let link = format!("{}_link", d.name);
+        let source: Source = match d.kind {
+            DeviceKind::SimD435 => camera_source(&d.name, profile.clone(), mount, scene.clone(), traj.clone(), clock, sim.frame_drop_probability, rng),
+            DeviceKind::SimT265 => {
+                let ms = sensors::simulate_t265(&traj, &mount, T265_RATE, &sensors::T265Errors::default(), &mut rng);
+                measurement_source(ms, &format!("/{}/odom/sample", d.name), &format!("{}_odom_frame", d.name), clock)
+            }
+            DeviceKind::SimMti300 => {
+                let out = sensors::simulate_imu(&traj, &layout, &mount, IMU_RATE, MAG_RATE, &sensors::ImuErrors::default(), &mut rng);
+                merge(measurement_source(out.imu, "/imu/data", &link, clock), measurement_source(out.mag, "/imu/mag", &link, clock))
+            }
+            DeviceKind::SimZedF9p => {
+                let errors = sensors::GnssErrors { baseline_km: sim.rtk_baseline_km, ..Default::default() };
+                let ms = sensors::simulate_gnss(&traj, &layout, &mount, start.real_ns as i64, GNSS_RATE, &errors, &schedule, &mut rng);
+                measurement_source(ms, "/gnss/fix", &link, clock)
+            }
+            DeviceKind::SimGroundTruth => measurement_source(sensors::simulate_ground_truth(&traj, TRUTH_RATE), "/ground_truth/odom", "w", clock),
+            other => return Err(SimError::RealDevice(d.name.clone(), other.as_str())),
+        };
+        sources.push(source);
+    }
+    recording.manifest.config.insert(
+        "sim_rtk_schedule".into(),
+        toml::Value::try_from(BTreeMap::from([("spans", schedule.iter().map(|s| vec![s.start, s.end.min(1e12)]).collect::<Vec<_>>())]))
+            .unwrap_or(toml::Value::Boolean(false)),
+    );
+
+    // Merge every source by host receive time, as a live recorder would see them.
+    let mut heads: Vec<Option<Arrival>> = sources.iter_mut().map(|s| s.next()).collect();
+    let mut heap: BinaryHeap<Reverse<(u64, usize)>> =
+        heads.iter().enumerate().filter_map(|(i, h)| h.as_ref().map(|a| Reverse((a.host.real_ns, i)))).collect();
+    let mut stamps: HashMap<StreamId, StampEstimator> = HashMap::new();
+    let mut next_progress = 0.1;
+    let mut result = Ok(());
+    while let Some(Reverse((_, i))) = heap.pop() {
+        let arrival = heads[i].take().expect("queued head");
+        for mut s in arrival.samples {
+            s.stamp_ns = stamps.entry(s.stream.clone()).or_insert_with(|| StampEstimator::new(10.0)).stamp(s.device_time, s.host_time.real_ns);
+            if let Err(e) = writers[i].write(&s) {
+                result = Err(e);
+                break;
+            }
+        }
+        if result.is_err() {
+            break;
+        }
+        let t = (arrival.host.real_ns - start.real_ns) as f64 * 1e-9;
+        if t >= next_progress * duration {
+            info!(progress = format!("{:.0} %", next_progress * 100.0), sim_time_s = format!("{t:.1}"), "recording");
+            next_progress += 0.1;
+        }
+        heads[i] = sources[i].next();
+        if let Some(a) = &heads[i] {
+            heap.push(Reverse((a.host.real_ns, i)));
+        }
+    }
+    drop(sources); // stops the render threads
+    let mut finish_err = None;
+    for w in writers {
+        match w.finish() {
+            Ok(summary) => recording.apply_summary(&summary),
+            Err(e) => finish_err = Some(e),
+        }
+    }
+    let stop = clock.host(duration);
+    let ok = result.is_ok() && finish_err.is_none();
+    let dir = recording.dir.clone();
+    let manifest = recording.finish(stop, ok)?;
+    result?;
+    if let Some(e) = finish_err {
+        return Err(e.into());
+    }
+    Ok(SimOutcome { session_dir: dir, manifest, duration })
+}
