@@ -98,6 +98,8 @@ pub enum Payload {
     MagneticField(MagneticField),
     Odometry(Odometry),
     Fix(GnssFix),
+    /// Calibration of an image stream, sent with each of its frames (as `camera_info`).
+    CameraInfo(Arc<Intrinsics>),
     /// Bytes exactly as read from a serial device, for decoding again later.
     Raw(Arc<[u8]>),
 }
@@ -149,6 +151,21 @@ pub struct Image {
     /// Bytes per row.
     pub step: u32,
     pub data: Arc<[u8]>,
+}
+
+/// Pinhole intrinsics of one image stream, as `sensor_msgs/CameraInfo` carries them.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Intrinsics {
+    pub width: u32,
+    pub height: u32,
+    pub fx: f64,
+    pub fy: f64,
+    pub ppx: f64,
+    pub ppy: f64,
+    /// ROS distortion model name (`plumb_bob` for RealSense Brown-Conrady).
+    pub model: String,
+    pub coeffs: Vec<f64>,
 }
 
 /// An IMU sample in the sensor's frame. Covariances are row-major 3x3; a first element of -1

@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::geom::Pose;
+pub use crate::sample::Intrinsics;
 use crate::sample::TimeDomain;
 use crate::session::ros2::encode::StaticTransform;
 
@@ -125,21 +126,6 @@ pub struct DeviceInfo {
     pub drops_source: u64,
     #[serde(default)]
     pub drops_queue: u64,
-}
-
-/// Pinhole intrinsics of one image stream, as `sensor_msgs/CameraInfo` carries them.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct Intrinsics {
-    pub width: u32,
-    pub height: u32,
-    pub fx: f64,
-    pub fy: f64,
-    pub ppx: f64,
-    pub ppy: f64,
-    /// ROS distortion model name (`plumb_bob` for RealSense Brown-Conrady).
-    pub model: String,
-    pub coeffs: Vec<f64>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]

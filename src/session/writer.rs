@@ -13,7 +13,6 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 
 use crate::sample::{Payload, Sample};
-use crate::session::manifest::Intrinsics;
 use crate::session::ros2::{self, encode, Qos};
 
 /// Chunk compression of a device's files.
@@ -281,32 +280,13 @@ impl DeviceWriter {
         let topic = sample.stream.as_str();
         if !self.index.contains_key(topic) {
             let qos = match sample.payload {
-                Payload::Image(_) => Qos::SensorData,
+                Payload::Image(_) | Payload::CameraInfo(_) => Qos::SensorData,
                 _ => Qos::Reliable,
             };
             self.declare(StreamDef::new(topic, encode::ros_type(&sample.payload), qos))?;
         }
         let buf = encode::encode_payload(std::mem::take(&mut self.buf), sample.stamp_ns, &sample.frame_id, &sample.payload);
         let r = self.write_encoded(topic, sample.seq, sample.host_time.real_ns, &buf);
-        self.buf = buf;
-        r
-    }
-
-    /// Writes a `sensor_msgs/CameraInfo` for an image stream.
-    pub fn write_camera_info(
-        &mut self,
-        topic: &str,
-        seq: u64,
-        log_ns: u64,
-        stamp_ns: i64,
-        frame_id: &str,
-        k: &Intrinsics,
-    ) -> Result<(), WriterError> {
-        if !self.index.contains_key(topic) {
-            self.declare(StreamDef::new(topic, "sensor_msgs/msg/CameraInfo", Qos::SensorData))?;
-        }
-        let buf = encode::camera_info(std::mem::take(&mut self.buf), stamp_ns, frame_id, k);
-        let r = self.write_encoded(topic, seq, log_ns, &buf);
         self.buf = buf;
         r
     }

@@ -4,7 +4,7 @@
 use super::cdr::CdrWriter;
 use crate::geom::{Pose, Quat, Vec3};
 use crate::sample::{CarrierSolution, FixType, GnssFix, Image, Imu, MagneticField, Odometry, Payload};
-use crate::session::manifest::Intrinsics;
+use crate::sample::Intrinsics;
 
 /// ROS 2 type (`pkg/msg/Type`) of the message a payload becomes.
 pub fn ros_type(payload: &Payload) -> &'static str {
@@ -14,6 +14,7 @@ pub fn ros_type(payload: &Payload) -> &'static str {
         Payload::MagneticField(_) => "sensor_msgs/msg/MagneticField",
         Payload::Odometry(_) => "nav_msgs/msg/Odometry",
         Payload::Fix(_) => "sensor_msgs/msg/NavSatFix",
+        Payload::CameraInfo(_) => "sensor_msgs/msg/CameraInfo",
         Payload::Raw(_) => RAW_BYTES_TYPE,
     }
 }
@@ -53,6 +54,7 @@ pub fn encode_payload(buf: Vec<u8>, stamp_ns: i64, frame_id: &str, payload: &Pay
         Payload::Odometry(o) => odometry(&mut w, stamp_ns, frame_id, o),
         Payload::Fix(f) => nav_sat_fix(&mut w, stamp_ns, frame_id, f),
         Payload::Raw(bytes) => uint8_multi_array(&mut w, bytes),
+        Payload::CameraInfo(k) => camera_info(&mut w, stamp_ns, frame_id, k),
     }
     w.into_inner()
 }
@@ -137,9 +139,8 @@ fn uint8_multi_array(w: &mut CdrWriter, bytes: &[u8]) {
 }
 
 /// `sensor_msgs/CameraInfo` for a rectified stream (`plumb_bob`, R = I, P = [K | 0]).
-pub fn camera_info(buf: Vec<u8>, stamp_ns: i64, frame_id: &str, k: &Intrinsics) -> Vec<u8> {
-    let mut w = CdrWriter::new(buf);
-    header(&mut w, stamp_ns, frame_id);
+fn camera_info(w: &mut CdrWriter, stamp_ns: i64, frame_id: &str, k: &Intrinsics) {
+    header(w, stamp_ns, frame_id);
     w.u32(k.height);
     w.u32(k.width);
     w.string(&k.model);
@@ -154,7 +155,6 @@ pub fn camera_info(buf: Vec<u8>, stamp_ns: i64, frame_id: &str, k: &Intrinsics) 
         w.u32(0); // roi: x_offset, y_offset, height, width (all zero = full frame)
     }
     w.bool(false); // roi.do_rectify
-    w.into_inner()
 }
 
 /// One static transform: pose of `child` in `parent`.
