@@ -6,3 +6,6 @@ pub mod cfg;
 pub mod frame;
 pub mod rtcm3;
 pub mod ubx;
+pub mod decode;
+pub mod nmea;
+pub mod sample;
