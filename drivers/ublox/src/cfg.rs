@@ -46,6 +46,8 @@ pub enum CfgError {
     BadHeader(usize),
     #[error("{what}: {n} keys given, at most {max} allowed per message", max = MAX_KEYS_PER_MESSAGE)]
     TooManyKeys { what: &'static str, n: usize },
+    #[error("RTCM3 message type {0} has no CFG-MSGOUT key in this driver (1005, 1074/1077, 1084/1087, 1094/1097, 1124/1127, 1230, 4072)")]
+    UnsupportedRtcmMessage(u16),
     #[error("VALDEL acts on BBR and flash only, got layer mask {0:#04x}")]
     BadDeleteLayers(u8),
 }

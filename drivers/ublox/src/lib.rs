@@ -9,3 +9,4 @@ pub mod ubx;
 pub mod decode;
 pub mod nmea;
 pub mod sample;
+pub mod device;
