@@ -10,3 +10,5 @@ pub mod decode;
 pub mod nmea;
 pub mod sample;
 pub mod device;
+pub mod emulator;
+pub mod ntrip;
