@@ -142,6 +142,9 @@ pub fn decode_nmea_json(sentence: &str, offset: u64) -> Result<Value, NmeaDecode
             "time_of_day": z.utc_time.as_ref().map(seconds_of_day),
             "day": z.day, "month": z.month, "year": z.year,
         }),
+        nmea::ParseResult::TXT(t) => json!({
+            "count": t.count, "seq": t.seq, "text_ident": t.text_ident, "text": t.text.as_str(),
+        }),
         nmea::ParseResult::Unsupported(_) => json!({ "unsupported": true, "sentence": sentence }),
         other => json!({ "debug": format!("{other:?}") }),
     };

@@ -157,12 +157,13 @@ impl FixType {
             Self::TimeOnly => 5,
         }
     }
-    /// gpsd TPV `mode`: 1 no fix, 2 2D, 3 3D.
+    /// gpsd TPV `mode`: 1 no fix, 2 2D, 3 3D. gpsd's UBX driver reports time-only (a surveyed-in base,
+    /// whose position is fixed) as 3D, and dead reckoning as 2D.
     pub fn gpsd_mode(self) -> u8 {
         match self {
-            Self::NoFix | Self::TimeOnly => 1,
+            Self::NoFix => 1,
             Self::Fix2D | Self::DeadReckoning => 2,
-            Self::Fix3D | Self::GnssDeadReckoning => 3,
+            Self::Fix3D | Self::GnssDeadReckoning | Self::TimeOnly => 3,
         }
     }
 }
