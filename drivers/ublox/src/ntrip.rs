@@ -260,6 +260,7 @@ impl NtripClient {
     fn drop_connection(&mut self, why: &str) {
         tracing::warn!(caster = %self.caster(), why, backoff_s = self.backoff.as_secs_f64(), "NTRIP link down, reconnecting");
         self.conn = None;
+        self.framer.discard_partial();
         self.next_attempt = Instant::now() + self.backoff;
         self.backoff = (self.backoff * 2).min(Duration::from_secs_f64(self.config.backoff_max_s));
     }

@@ -126,6 +126,13 @@ impl Rtcm3Framer {
         }
     }
 
+    /// A link dropped: bytes of a frame begun on the old connection cannot continue on the new one.
+    pub fn discard_partial(&mut self) {
+        let pending = self.splitter.pending_len() as u64;
+        self.stats.skipped_bytes += self.splitter.stats().skipped_bytes + pending;
+        self.splitter = crate::frame::FrameSplitter::new();
+    }
+
     pub fn note_reconnect(&mut self) {
         self.stats.reconnects += 1;
     }
