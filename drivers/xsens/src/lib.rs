@@ -1,1 +1,14 @@
-//! placeholder: this crate arrives with its own issue.
+//! Xsens MTi-300 driver: a sans-io Xbus codec, a device driver over any byte port, and a
+//! byte-level emulator of the device for tests and simulation.
+//!
+//! This crate knows nothing of the `sensorbox` application; the application depends on it.
+
+pub mod frame;
+pub mod ids;
+pub mod message;
+pub mod mtdata2;
+
+pub use frame::{encode_frame, Framer, FramerEvent, FramerStats, RawFrame};
+pub use ids::{mid, BaudRate, CoordinateFrame, DataId, DataKind, Precision};
+pub use message::{DeviceErrorCode, FirmwareRevision, Message, MessageError, OutputSetting};
+pub use mtdata2::{DataItem, DataValue, ImuReading, MtData2, MtData2Error, UtcTime};
