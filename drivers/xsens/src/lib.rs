@@ -12,3 +12,10 @@ pub use frame::{encode_frame, Framer, FramerEvent, FramerStats, RawFrame};
 pub use ids::{mid, BaudRate, CoordinateFrame, DataId, DataKind, Precision};
 pub use message::{DeviceErrorCode, FirmwareRevision, Message, MessageError, OutputSetting};
 pub use mtdata2::{DataItem, DataValue, ImuReading, MtData2, MtData2Error, UtcTime};
+
+pub mod config;
+pub mod driver;
+pub mod emulator;
+
+pub use config::{DeviceSetup, OutputConfig};
+pub use driver::{BytePort, DeviceInfo, DriverError, DriverOptions, Sample, XsensDriver};
