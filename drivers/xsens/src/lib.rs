@@ -16,6 +16,7 @@ pub use mtdata2::{DataItem, DataValue, ImuReading, MtData2, MtData2Error, UtcTim
 pub mod config;
 pub mod driver;
 pub mod emulator;
+pub mod json;
 
 pub use config::{DeviceSetup, OutputConfig};
 pub use driver::{BytePort, DeviceInfo, DriverError, DriverOptions, Sample, XsensDriver};
