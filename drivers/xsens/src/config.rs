@@ -144,7 +144,7 @@ impl OutputSchedule {
         for &s in settings {
             let period = if s.frequency == FREQUENCY_EVERY_PACKET || s.frequency == 0 {
                 0
-            } else if SAMPLE_TIME_FINE_HZ % s.frequency as u32 == 0 {
+            } else if SAMPLE_TIME_FINE_HZ.is_multiple_of(s.frequency as u32) {
                 SAMPLE_TIME_FINE_HZ / s.frequency as u32
             } else {
                 return Err(ConfigError::BadSetting {
@@ -163,11 +163,11 @@ impl OutputSchedule {
 
     /// Outputs due at `tick`, or `None` when no packet goes out then.
     pub fn due_at(&self, tick: u64) -> Option<Vec<OutputSetting>> {
-        let rated_due = self.entries.iter().any(|&(_, p)| p != 0 && tick % p as u64 == 0);
+        let rated_due = self.entries.iter().any(|&(_, p)| p != 0 && tick.is_multiple_of(p as u64));
         rated_due.then(|| {
             self.entries
                 .iter()
-                .filter(|&&(_, p)| p == 0 || tick % p as u64 == 0)
+                .filter(|&&(_, p)| p == 0 || tick.is_multiple_of(p as u64))
                 .map(|&(s, _)| s)
                 .collect()
         })

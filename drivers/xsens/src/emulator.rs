@@ -511,7 +511,7 @@ impl<M: MotionSource, T: TimeSource> Emulator<M, T> {
                 continue;
             }
             let max = max_rate(kind);
-            if every_packet || s.frequency > max || max % s.frequency != 0 {
+            if every_packet || s.frequency > max || !max.is_multiple_of(s.frequency) {
                 return Err(DeviceErrorCode::INVALID_PARAM);
             }
         }

@@ -256,4 +256,51 @@ mod tests {
             CaptureSummary { frames: 4, checksum_errors: 1, skipped_bytes: 3 + 5 + 3, malformed: 1, unknown_items: 1, mtdata2: 1 }
         );
     }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(48))]
+
+        /// A realistic stream (full-output MTData2 in all precisions, garbage, a bad checksum)
+        /// replayed in random chunks of 1..=100 bytes decodes exactly as in one piece.
+        #[test]
+        fn random_chunk_replay_matches_whole(
+            chunks in proptest::collection::vec(1usize..=100, 1..50),
+            seed in 0u32..1000,
+        ) {
+            let mut cap = Vec::new();
+            for i in 0..60u32 {
+                let p = Precision::ALL[((i + seed) % 4) as usize];
+                let f = CoordinateFrame::ALL[((i + seed) % 3) as usize];
+                let t = (i + seed) as f64 * 0.0025;
+                let d = MtData2 { items: vec![
+                    DataItem::new(DataValue::PacketCounter(i as u16), p, f),
+                    DataItem::new(DataValue::SampleTimeFine(i * 25), p, f),
+                    DataItem::new(DataValue::Quaternion([t.cos(), 0.0, 0.0, t.sin()]), p, f),
+                    DataItem::new(DataValue::Acceleration([t, -t, 9.81]), p, f),
+                    DataItem::new(DataValue::RateOfTurn([0.1, 0.2, t]), p, f),
+                    DataItem::new(DataValue::MagneticField([0.4, 0.0, -0.9]), p, f),
+                    DataItem::new(DataValue::Temperature(25.0 + t), p, f),
+                    DataItem::new(DataValue::StatusWord(3), p, f),
+                ], unknown: vec![] };
+                let mut frame = Message::MtData2(d).to_bytes();
+                if i % 17 == 5 { *frame.last_mut().unwrap() ^= 0x40; }
+                cap.extend(frame);
+                if i % 13 == 0 { cap.extend([0x00, 0xFA, 0x12, (seed % 250) as u8]); }
+            }
+            let (whole, whole_summary) = decode_capture(&cap);
+            let mut dec = CaptureDecoder::new();
+            let mut pieces = Vec::new();
+            let (mut pos, mut k) = (0, 0);
+            while pos < cap.len() {
+                let n = chunks[k % chunks.len()].min(cap.len() - pos);
+                pieces.extend(dec.push(&cap[pos..pos + n]));
+                pos += n;
+                k += 1;
+            }
+            proptest::prop_assert_eq!(dec.finish(), whole_summary);
+            proptest::prop_assert_eq!(pieces, whole);
+            proptest::prop_assert_eq!(whole_summary.checksum_errors, 4);
+            proptest::prop_assert_eq!(whole_summary.mtdata2, 56);
+        }
+    }
 }

@@ -168,7 +168,7 @@ pub enum MessageError {
 }
 
 fn settings_from(payload: &[u8], message: &'static str, mid: u8) -> Result<Vec<OutputSetting>, MessageError> {
-    if payload.len() % 4 != 0 {
+    if !payload.len().is_multiple_of(4) {
         return Err(MessageError::PayloadLength { message, mid, expected: "a multiple of 4", got: payload.len() });
     }
     Ok(payload

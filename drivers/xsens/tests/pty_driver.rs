@@ -128,7 +128,7 @@ fn high_rate_outputs_at_1000hz_interleave_with_400hz() {
         n += 1;
         hr += s.reading.rate_of_turn_hr_radps.is_some() as u32;
         base += s.reading.quaternion_wxyz.is_some() as u32;
-        assert_eq!(s.reading.rate_of_turn_hr_radps.is_some(), ticks % 10 == 0);
+        assert_eq!(s.reading.rate_of_turn_hr_radps.is_some(), ticks.is_multiple_of(10));
     }
     // One second of device time after the first packet: 1000 HR, 400 base, 1200 packets.
     assert_eq!((hr, base, n), (1000, 400, 1200));
