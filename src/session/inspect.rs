@@ -957,6 +957,9 @@ pub struct FileReport {
 /// The report of [`inspect_files`].
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct InspectReport {
+    /// Session id (the folder name) when a session folder was inspected; absent for bare files.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub session: Option<String>,
     /// One entry per file, in the order given.
     pub files: Vec<FileReport>,
     /// One entry per topic, sorted by topic.
@@ -1148,6 +1151,7 @@ pub fn inspect_files(
         .collect();
     let messages = files.iter().map(|f| f.messages).sum();
     Ok(InspectReport {
+        session: None,
         files,
         streams,
         messages,
