@@ -3,3 +3,4 @@
 
 pub mod layout;
 pub mod rng;
+pub mod scene;
