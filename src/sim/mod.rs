@@ -4,3 +4,4 @@
 pub mod layout;
 pub mod rng;
 pub mod scene;
+pub mod camera;
