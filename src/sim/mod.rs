@@ -1,7 +1,9 @@
 //! The simulated sensor box: a vineyard block, a robot driving a loop around one row, and
 //! models of every sensor at its real rate with its datasheet errors.
 
+pub mod camera;
 pub mod layout;
 pub mod rng;
+pub mod scene;
 pub mod sensors;
 pub mod trajectory;
