@@ -4,6 +4,7 @@
 pub mod camera;
 pub mod layout;
 pub mod rng;
+pub mod run;
 pub mod scene;
 pub mod sensors;
 pub mod trajectory;

@@ -13,7 +13,7 @@ use std::sync::Arc;
 use crossbeam_channel::{bounded, Receiver};
 use tracing::info;
 
-use super::camera::{D435Frames, D435Profile, D435Sim};
+use super::camera::{self, CameraIntrinsics, D435Frames, D435Profile, D435Sim};
 use super::layout::VineyardLayout;
 use super::rng::Rng;
 use super::scene::Vineyard;
@@ -81,6 +81,48 @@ fn arc(s: &str) -> Arc<str> {
     Arc::from(s)
 }
 
+fn profile_name(p: &D435Profile) -> &'static str {
+    if *p == D435Profile::full() {
+        "full"
+    } else if *p == D435Profile::small() {
+        "small"
+    } else {
+        "custom"
+    }
+}
+
+fn to_intrinsics(k: &CameraIntrinsics) -> Intrinsics {
+    Intrinsics {
+        width: k.width,
+        height: k.height,
+        fx: k.fx,
+        fy: k.fy,
+        ppx: k.ppx,
+        ppy: k.ppy,
+        model: "plumb_bob".into(),
+        coeffs: k.coeffs.to_vec(),
+    }
+}
+
+/// Intrinsics of one of a D435's streams (`color`, `depth`, `infra1`, `infra2`).
+fn stream_intrinsics(p: &D435Profile, stream: &str) -> Intrinsics {
+    match stream {
+        "color" => to_intrinsics(&p.color_intrinsics()),
+        // Depth is registered to the left imager; both imagers share the rectified intrinsics.
+        _ => to_intrinsics(&p.depth_intrinsics()),
+    }
+}
+
+/// Pose of a stream's optical frame in the camera's `<cam>_link`.
+fn stream_pose_in_link(stream: &str) -> Pose {
+    let depth = Pose::new(crate::geom::Vec3::ZERO, optical_in_link());
+    match stream {
+        "color" => depth.compose(&camera::depth_from_color()),
+        "infra2" => depth.compose(&camera::depth_from_ir2()),
+        _ => depth,
+    }
+}
+
 /// What a device contributes to the manifest and to its file.
 struct DevicePlan {
     name: String,
@@ -144,18 +186,17 @@ fn plan_device(d: &DeviceConfig, profile: &D435Profile) -> Result<DevicePlan, Si
     let info = match d.kind {
         DeviceKind::SimD435 => {
             let mut info = base_info(d, "Intel RealSense D435");
-            info.depth_scale = Some(profile.depth_scale);
+            info.depth_scale = Some(camera::DEPTH_SCALE_M);
+            let fps = profile.fps as f64;
             for s in CAMERA_STREAMS {
-                let k = profile.intrinsics(s);
                 let frame = format!("{name}_{s}_optical_frame");
-                let pose = profile.stream_pose_in_link(s);
-                frames.push(StaticTransform { parent: link.clone(), child: frame.clone(), pose: Pose::new(pose.translation, pose.rotation) });
+                frames.push(StaticTransform { parent: link.clone(), child: frame.clone(), pose: stream_pose_in_link(s) });
                 let (image, cinfo) = camera_topics(name, s);
-                streams.push(stream(&image, "sensor_msgs/msg/Image", Qos::SensorData, name, &frame, profile.fps, TimeDomain::Device));
-                streams.push(stream(&cinfo, "sensor_msgs/msg/CameraInfo", Qos::SensorData, name, &frame, profile.fps, TimeDomain::Device));
-                info.intrinsics.insert(s.to_string(), k);
+                streams.push(stream(&image, "sensor_msgs/msg/Image", Qos::SensorData, name, &frame, fps, TimeDomain::Device));
+                streams.push(stream(&cinfo, "sensor_msgs/msg/CameraInfo", Qos::SensorData, name, &frame, fps, TimeDomain::Device));
+                info.intrinsics.insert(s.to_string(), stream_intrinsics(profile, s));
             }
-            info.details.insert("profile".into(), profile.name.to_string());
+            info.details.insert("profile".into(), profile_name(profile).to_string());
             info.details.insert("usb_type".into(), "3.2 (simulated)".into());
             info
         }
@@ -233,18 +274,20 @@ fn camera_source(
         .name(format!("render-{name}"))
         .spawn(move || {
             let dev_clock = DeviceClock::random(&mut rng, 30.0);
-            let mut cam = D435Sim::new(profile.clone(), rng.fork("render"));
+            let mut cam = D435Sim::new(profile, &mut rng.fork("render"));
+            // One render thread per camera already; more would only contend for the cores.
+            cam.threads = 1;
             let topics: Vec<(StreamId, StreamId, Arc<str>, Arc<Intrinsics>)> = CAMERA_STREAMS
                 .iter()
                 .map(|s| {
                     let (i, c) = camera_topics(&name, s);
-                    (StreamId::new(&i), StreamId::new(&c), arc(&format!("{name}_{s}_optical_frame")), Arc::new(profile.intrinsics(s)))
+                    (StreamId::new(&i), StreamId::new(&c), arc(&format!("{name}_{s}_optical_frame")), Arc::new(stream_intrinsics(&profile, s)))
                 })
                 .collect();
-            let depth_optical = mount.compose(&profile.stream_pose_in_link("depth"));
+            let depth_optical = mount.compose(&stream_pose_in_link("depth"));
             // Colour and stereo sensors free-run on the camera's clock, a few ms apart.
             let color_phase = rng.range(0.0005, 0.003);
-            let period = 1.0 / profile.fps;
+            let period = 1.0 / profile.fps as f64;
             let first = rng.range(0.0, period);
             for k in 0u64.. {
                 let t = dev_clock.true_time(dev_clock.offset_s + first + k as f64 * period);
@@ -265,7 +308,7 @@ fn camera_source(
                 let mut samples = Vec::with_capacity(8);
                 let images = [
                     (0, !drop_color, color_phase, frames.color, PixelFormat::Rgb8),
-                    (1, !drop_stereo, 0.0, frames.depth_bytes(), PixelFormat::Z16),
+                    (1, !drop_stereo, 0.0, frames.depth.iter().flat_map(|d| d.to_le_bytes()).collect(), PixelFormat::Z16),
                     (2, !drop_stereo, 0.0, frames.ir1, PixelFormat::Y8),
                     (3, !drop_stereo, 0.0, frames.ir2, PixelFormat::Y8),
                 ];
@@ -322,7 +365,7 @@ pub fn run(opts: &SimOptions) -> Result<SimOutcome, SimError> {
         SimProfile::Full => D435Profile::full(),
         SimProfile::Small => D435Profile::small(),
     };
-    info!(seed = sim.seed, duration_s = duration, loop_m = traj.loop_length, profile = profile.name, "simulating the vineyard loop");
+    info!(seed = sim.seed, duration_s = duration, loop_m = traj.loop_length, profile = profile_name(&profile), "simulating the vineyard loop");
     let scene = Arc::new(Vineyard::new(&layout, &mut root.fork("scene")));
 
     let mut manifest = Manifest::default();
@@ -355,7 +398,7 @@ pub fn run(opts: &SimOptions) -> Result<SimOutcome, SimError> {
         let mut rng = root.fork(&d.name);
         let link = format!("{}_link", d.name);
         let source: Source = match d.kind {
-            DeviceKind::SimD435 => camera_source(&d.name, profile.clone(), mount, scene.clone(), traj.clone(), clock, sim.frame_drop_probability, rng),
+            DeviceKind::SimD435 => camera_source(&d.name, profile, mount, scene.clone(), traj.clone(), clock, sim.frame_drop_probability, rng),
             DeviceKind::SimT265 => {
                 let ms = sensors::simulate_t265(&traj, &mount, T265_RATE, &sensors::T265Errors::default(), &mut rng);
                 measurement_source(ms, &format!("/{}/odom/sample", d.name), &format!("{}_odom_frame", d.name), clock)
