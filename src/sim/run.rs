@@ -382,7 +382,11 @@ pub fn run(opts: &SimOptions) -> Result<SimOutcome, SimError> {
         manifest.frames.extend(plan.frames.iter().cloned());
         plans.push(plan);
     }
-    let start = HostTime::now();
+    // The simulated run starts on a whole second of the session clock, so GNSS epochs (on the
+    // GNSS time grid) fall at the same simulated instants for a seed, run after run.
+    let now = HostTime::now();
+    let shift = 1_000_000_000 - now.real_ns % 1_000_000_000;
+    let start = HostTime { mono_ns: now.mono_ns + shift, real_ns: now.real_ns + shift };
     let clock = SimClock { start };
     let mut recording = Recording::create(&opts.out_root, &opts.name, "", "sensorbox sim", start, manifest)?;
     recording.manifest.config.insert("sim_layout".into(), toml::Value::try_from(&layout).unwrap_or(toml::Value::Boolean(false)));
