@@ -14,10 +14,12 @@
 //!    as on the real ASIC which matches left against right;
 //! 3. depth = fx*B / (disparity + disparity noise), then holes: range limits, dropouts;
 //! 4. IR1 and IR2 are shaded from the same surface attributes plus the projector dot pattern,
-//!    so IR2 is IR1 shifted by the disparity; pixels only the right imager sees are raycast;
-//! 5. colour: samples are splatted into the colour image (z-buffer); pixels the depth imager
-//!    did not see are raycast from the colour imager. The colour image thus has the depth
-//!    sampling's detail (about 1.4 colour pixels per depth pixel) plus procedural soil detail.
+//!    so IR2 is IR1 shifted by the disparity; holes of 1-2 px in the warped right image take the
+//!    farther neighbour, wider ones (disocclusions, the right image border) are raycast;
+//! 5. colour: samples are splatted into the colour image (z-buffer, footprint scaled by the
+//!    focal-length ratio); 1-2 px holes take the farther neighbour, the rest is raycast from
+//!    the colour imager. The colour image thus has the depth sampling's detail (about 1.4
+//!    colour pixels per depth pixel) plus procedural soil detail.
 //!
 //! Error sources (figures cited at the constants): depth RMS error ≈ z²·subpixel/(fx·B) from
 //! Intel's "Tuning depth cameras for best performance" / depth-quality whitepaper, subpixel 0.08
@@ -573,6 +575,29 @@ impl D435Sim {
                 }
             }
         }
+        // One- and two-pixel holes between splats (disocclusions, rounding): the farther
+        // neighbour in the row fills them; larger holes get a ray of their own below.
+        for row in 0..ch {
+            let (zr, sr) = (&zbuf[row * cw..(row + 1) * cw], &mut src[row * cw..(row + 1) * cw]);
+            let mut x = 1;
+            while x + 1 < cw {
+                if sr[x] == EMPTY && sr[x - 1] != EMPTY {
+                    let mut e = x;
+                    while e < cw && sr[e] == EMPTY && e - x < 3 {
+                        e += 1;
+                    }
+                    if e < cw && e - x <= 2 && sr[e] != EMPTY {
+                        let fill = if zr[x - 1] >= zr[e] { sr[x - 1] } else { sr[e] };
+                        for v in &mut sr[x..e] {
+                            *v = fill;
+                        }
+                    }
+                    x = e;
+                } else {
+                    x += 1;
+                }
+            }
+        }
         let light = scene.lighting;
         let m = world_from_depth.rotation.to_matrix();
         let origin = world_from_depth.transform_point(t);
@@ -738,6 +763,26 @@ fn warp_row_right(row: &[Sample], fb: f64, out: &mut [[f32; 2]]) {
                     x += 1.0;
                 }
             }
+        }
+    }
+    // Holes of one or two pixels between covered pixels are disocclusions too narrow to be worth
+    // a ray: take the farther (smaller-disparity) neighbour, as background shows there.
+    let mut x = 1;
+    while x + 1 < w {
+        if out[x][0] < 0.0 && out[x - 1][0] >= 0.0 {
+            let mut e = x;
+            while e < w && out[e][0] < 0.0 && e - x < 3 {
+                e += 1;
+            }
+            if e < w && e - x <= 2 && out[e][0] >= 0.0 {
+                let fill = if out[x - 1][0] <= out[e][0] { out[x - 1] } else { out[e] };
+                for o in &mut out[x..e] {
+                    *o = fill;
+                }
+            }
+            x = e;
+        } else {
+            x += 1;
         }
     }
 }

@@ -238,6 +238,15 @@ fn dist_sphere(p: Vec3, b: &Berry) -> f64 {
 // Ground: tabulated heightfield plus a colour / material texture.
 
 const GROUND_STEP: f64 = 0.1;
+/// Tile of the ground's max-height / slope summary, m (a whole number of table steps).
+const TILE: f64 = 1.0;
+const TILE_CELLS: usize = 10;
+
+#[derive(Debug, Clone, Copy)]
+struct Tile {
+    h_max: f32,
+    slope: f32,
+}
 const TEXEL: f64 = 0.05;
 /// Ground modelled beyond the rows, m: the 3 m headlands plus what a camera sees past them.
 const GROUND_MARGIN: f64 = 14.0;
@@ -250,6 +259,12 @@ struct Ground {
     heights: Vec<f32>,
     /// Upper bound of |grad h| over the table (exact for the bilinear surface).
     slope_bound: f64,
+    /// Highest sample of the table.
+    h_max: f64,
+    /// 1 m tiles: highest sample and slope bound of the bilinear surface over each.
+    tiles_x: usize,
+    tiles_y: usize,
+    tiles: Vec<Tile>,
     tnx: usize,
     tny: usize,
     /// Per texel: linear RGB as u8 and the material index.
@@ -270,15 +285,29 @@ impl Ground {
                 heights.push(layout.ground_height(x, y) as f32);
             }
         }
+        // Per-cell slope bound of the bilinear surface (the largest edge difference in each
+        // direction bounds the gradient everywhere in the cell), gathered per 1 m tile.
+        let tiles_x = (nx - 1) / TILE_CELLS;
+        let tiles_y = (ny - 1) / TILE_CELLS;
+        let mut tiles = vec![Tile { h_max: f32::MIN, slope: 0.0 }; tiles_x * tiles_y];
         let mut slope: f64 = 0.0;
         for j in 0..ny - 1 {
             for i in 0..nx - 1 {
                 let h = |a: usize, b: usize| heights[b * nx + a] as f64;
                 let gx = ((h(i + 1, j) - h(i, j)).abs()).max((h(i + 1, j + 1) - h(i, j + 1)).abs());
                 let gy = ((h(i, j + 1) - h(i, j)).abs()).max((h(i + 1, j + 1) - h(i + 1, j)).abs());
-                slope = slope.max((gx * gx + gy * gy).sqrt() / GROUND_STEP);
+                let s_cell = (gx * gx + gy * gy).sqrt() / GROUND_STEP;
+                slope = slope.max(s_cell);
+                let (ti, tj) = ((i / TILE_CELLS).min(tiles_x.max(1) - 1), (j / TILE_CELLS).min(tiles_y.max(1) - 1));
+                if tiles_x > 0 && tiles_y > 0 {
+                    let t = &mut tiles[tj * tiles_x + ti];
+                    let cell_max = h(i, j).max(h(i + 1, j)).max(h(i, j + 1)).max(h(i + 1, j + 1));
+                    t.h_max = t.h_max.max(cell_max as f32 + 1e-6);
+                    t.slope = t.slope.max((s_cell * 1.001 + 1e-9) as f32);
+                }
             }
         }
+        let h_max = heights.iter().fold(f64::MIN, |m, &h| m.max(h as f64)) + 1e-6;
         let tnx = ((nx - 1) as f64 * GROUND_STEP / TEXEL) as usize + 1;
         let tny = ((ny - 1) as f64 * GROUND_STEP / TEXEL) as usize + 1;
         // Soil brightness at two scales and a grass-cover field, as bilinear value noise.
@@ -326,7 +355,7 @@ impl Ground {
                 texels.push([q(rgb[0]), q(rgb[1]), q(rgb[2]), kind.index()]);
             }
         }
-        Ground { x0, y0, nx, ny, heights, slope_bound: slope * 1.001 + 1e-9, tnx, tny, texels }
+        Ground { x0, y0, nx, ny, heights, slope_bound: slope * 1.001 + 1e-9, h_max, tiles_x, tiles_y, tiles, tnx, tny, texels }
     }
 
     /// Bilinear cell lookup: (h00, h10, h01, h11, ax, ay); outside the table the edge values
@@ -368,19 +397,80 @@ impl Ground {
     }
 
     /// First crossing of the ray below the ground in (0, t_max).
+    ///
+    /// Walks the 1 m tiles under the ray (2-D DDA): a tile whose highest sample lies below the
+    /// ray's segment over it is skipped whole; otherwise the segment is marched with the tile's
+    /// own slope bound. Outside the table (edge-extended ground) the global bound is used.
     fn raycast(&self, o: Vec3, d: Vec3, t_max: f64) -> Option<f64> {
+        let f0 = o.z - self.height(o.x, o.y);
+        if f0 <= 0.0 {
+            return Some(0.0);
+        }
+        let (tx0, ty0) = ((o.x - self.x0) / TILE, (o.y - self.y0) / TILE);
+        if tx0 < 0.0 || ty0 < 0.0 || tx0 >= self.tiles_x as f64 || ty0 >= self.tiles_y as f64 {
+            return self.march(o, d, 0.0, f0, t_max, self.slope_bound);
+        }
+        let (mut i, mut j) = (tx0 as isize, ty0 as isize);
+        let step_x: isize = if d.x > 0.0 { 1 } else { -1 };
+        let step_y: isize = if d.y > 0.0 { 1 } else { -1 };
+        let next_edge = |c: isize, st: isize, o: f64, org: f64, dd: f64| {
+            if dd == 0.0 {
+                f64::INFINITY
+            } else {
+                let edge = org + (if st > 0 { c + 1 } else { c }) as f64 * TILE;
+                (edge - o) / dd
+            }
+        };
+        let mut tnx = next_edge(i, step_x, o.x, self.x0, d.x);
+        let mut tny = next_edge(j, step_y, o.y, self.y0, d.y);
+        let (dtx, dty) = (if d.x == 0.0 { f64::INFINITY } else { TILE / d.x.abs() }, if d.y == 0.0 { f64::INFINITY } else { TILE / d.y.abs() });
+        let (mut t, mut ft) = (0.0, f0);
+        loop {
+            let t_exit = tnx.min(tny).min(t_max);
+            let tile = self.tiles[j as usize * self.tiles_x + i as usize];
+            let z_low = o.z + d.z * if d.z < 0.0 { t_exit } else { t };
+            if z_low <= tile.h_max as f64 {
+                let f_entry = if t > 0.0 { (o.z + d.z * t) - self.height(o.x + d.x * t, o.y + d.y * t) } else { ft };
+                if f_entry <= 0.0 {
+                    return Some(t);
+                }
+                if let Some(hit) = self.march(o, d, t, f_entry, t_exit, tile.slope as f64) {
+                    return Some(hit);
+                }
+            } else if d.z >= 0.0 && z_low > self.h_max {
+                return None;
+            }
+            if t_exit >= t_max {
+                return None;
+            }
+            if tnx < tny {
+                i += step_x;
+                tnx += dtx;
+            } else {
+                j += step_y;
+                tny += dty;
+            }
+            t = t_exit;
+            if i < 0 || j < 0 || i >= self.tiles_x as isize || j >= self.tiles_y as isize {
+                ft = (o.z + d.z * t) - self.height(o.x + d.x * t, o.y + d.y * t);
+                if ft <= 0.0 {
+                    return Some(t);
+                }
+                return self.march(o, d, t, ft, t_max, self.slope_bound);
+            }
+        }
+    }
+
+    /// March from `t` (where the ray is `ft` above the ground) to `t_end` with slope bound
+    /// `slope`; returns the crossing.
+    fn march(&self, o: Vec3, d: Vec3, mut t: f64, mut ft: f64, t_end: f64, slope: f64) -> Option<f64> {
         let f = |t: f64| {
             let p = o + d * t;
             p.z - self.height(p.x, p.y)
         };
-        let mut t = 0.0;
-        let mut ft = f(0.0);
-        if ft <= 0.0 {
-            return Some(0.0);
-        }
         let dxy = (d.x * d.x + d.y * d.y).sqrt();
         // f can fall no faster than this per metre along the ray.
-        let rate = self.slope_bound * dxy - d.z;
+        let rate = slope * dxy - d.z;
         if rate <= 0.0 {
             return None;
         }
@@ -389,9 +479,9 @@ impl Ground {
             // take fixed small steps to bracket the crossing.
             let step = (ft / rate).max(0.003);
             let mut t_next = t + step;
-            let at_end = t_next >= t_max;
+            let at_end = t_next >= t_end;
             if at_end {
-                t_next = t_max;
+                t_next = t_end;
             }
             let f_next = f(t_next);
             // Within 20 µm above the surface: that is the hit (no bracketing needed).
