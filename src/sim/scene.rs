@@ -1209,8 +1209,14 @@ impl Vineyard {
         }
         let g0 = ground_z.unwrap_or_else(|| self.ground.height(p.x, p.y));
         let mut vis = 1.0;
+        // Horizontal reach across the rows of a sun ray before it climbs above the canopy top.
+        let reach = 0.5 * l.canopy_width + ((g0 + l.canopy_top - p.z).max(0.0) * s.y.abs() / s.z);
         for row in 0..l.rows {
             let y_row = l.row_y(row);
+            let dy = y_row - p.y;
+            if dy.abs() > reach + 0.5 * l.canopy_width || dy * s.y < -0.5 * l.canopy_width {
+                continue;
+            }
             let mut path = canopy_path_to_sun(p, s, y_row, 0.5 * l.canopy_width, g0 + l.canopy_bottom, g0 + l.canopy_top);
             // Clip to the row's length.
             if path > 0.0 && s.x.abs() > 1e-9 {
