@@ -299,7 +299,9 @@ mod tests {
             }
             proptest::prop_assert_eq!(dec.finish(), whole_summary);
             proptest::prop_assert_eq!(pieces, whole);
-            proptest::prop_assert_eq!(whole_summary.checksum_errors, 4);
+            // The four corrupted frames at least; a preamble and bus id that happen to occur
+            // inside payload bytes make a false candidate that fails its checksum too.
+            proptest::prop_assert!(whole_summary.checksum_errors >= 4);
             proptest::prop_assert_eq!(whole_summary.mtdata2, 56);
         }
     }

@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# The whole test suite, on a fresh Debian/Ubuntu machine: installs what the tests need (Debian
+# packages, the Python readers used as independent checks), then runs every test of the
+# workspace. `.ci/run` calls exactly this.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+as_root() { if [ "$(id -u)" = 0 ]; then "$@"; else sudo "$@"; fi; }
+
+# Debian packages: rtklib (str2str, a real NTRIP caster for the u-blox tests), Python with venv.
+missing=()
+command -v str2str >/dev/null 2>&1 || missing+=(rtklib)
+command -v python3 >/dev/null 2>&1 || missing+=(python3)
+python3 -c 'import venv, ensurepip' >/dev/null 2>&1 || missing+=(python3-venv)
+if [ ${#missing[@]} -gt 0 ]; then
+  echo "installing Debian packages: ${missing[*]}"
+  as_root apt-get update -qq
+  as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${missing[@]}"
+fi
+
+# Independent ROS 2 / MCAP readers, pinned to the versions the format was checked with
+# (../shared/reference/mcap-ros2.md), in a private virtual environment.
+venv=target/test-venv
+if [ ! -x "$venv/bin/python3" ]; then python3 -m venv "$venv"; fi
+"$venv/bin/python3" -m pip install --quiet --disable-pip-version-check \
+  mcap==1.6.0 mcap-ros2-support==0.6.0 rosbags==0.11.9
+export PATH="$PWD/$venv/bin:$PATH"
+
+# Under CI a missing checker is a failure, not a skip.
+export CI="${CI:-}"
+cargo test --workspace --locked "$@"
