@@ -12,3 +12,4 @@ pub mod timefmt;
 pub mod geodesy;
 pub mod timesync;
 pub mod config;
+pub mod daemon;
