@@ -8,3 +8,4 @@ pub mod run;
 pub mod scene;
 pub mod sensors;
 pub mod trajectory;
+pub mod world;
