@@ -6,7 +6,8 @@
 //! a second, summary and footer at the end. The baseline is `dd bs=4M conv=fdatasync`: the same
 //! number of bytes with `write_all` in 4 MiB blocks into one file and one sync at the end (the
 //! fastest way to put those bytes on this disk). Both end with a full sync.
-//! Runs alternate (raw, recorder, raw, recorder, ...) so disk state affects both alike.
+//! A second baseline repeats the recorder's I/O pattern without the recorder: the same bytes per
+//! device file in the same order, synced as often. Runs alternate so disk state affects all alike.
 //!
 //! cargo run --release --example recorder_bench -- [--seconds 10] [--reps 3] [--dir DIR] [--compression none|zstd|lz4]
 
@@ -133,14 +134,14 @@ fn schedule(seconds: f64) -> (Vec<Msg>, Vec<(String, Vec<StreamDef>)>) {
     (msgs, devices)
 }
 
-fn encoded_bytes(msgs: &[Msg]) -> u64 {
+fn encoded_sizes(msgs: &[Msg]) -> Vec<usize> {
     let mut buf = Vec::new();
-    let mut total = 0;
-    for m in msgs {
-        buf = sensorbox::session::ros2::encode::encode_payload(buf, 0, "frame", &m.payload);
-        total += buf.len() as u64;
-    }
-    total
+    msgs.iter()
+        .map(|m| {
+            buf = sensorbox::session::ros2::encode::encode_payload(std::mem::take(&mut buf), 0, "frame", &m.payload);
+            buf.len()
+        })
+        .collect()
 }
 
 fn raw_write(dir: &Path, bytes: u64) -> f64 {
@@ -157,6 +158,32 @@ fn raw_write(dir: &Path, bytes: u64) -> f64 {
     f.sync_all().unwrap();
     let dt = t0.elapsed().as_secs_f64();
     std::fs::remove_file(&path).unwrap();
+    dt
+}
+
+/// The recorder's I/O pattern without the recorder: each message's CDR bytes written as they
+/// come into its device's file, every file synced once a second and at the end.
+fn raw_per_device_write(dir: &Path, msgs: &[Msg], sizes: &[usize], devices: usize) -> f64 {
+    let sdir = dir.join("raw-session");
+    std::fs::create_dir_all(&sdir).unwrap();
+    let block = vec![0x5au8; *sizes.iter().max().unwrap()];
+    let t0 = Instant::now();
+    let mut files: Vec<File> = (0..devices).map(|d| File::create(sdir.join(format!("d{d}.bin"))).unwrap()).collect();
+    let mut last_sync = Instant::now();
+    for (m, &n) in msgs.iter().zip(sizes) {
+        files[m.device].write_all(&block[..n]).unwrap();
+        if last_sync.elapsed().as_secs_f64() >= 1.0 {
+            for f in &files {
+                f.sync_data().unwrap();
+            }
+            last_sync = Instant::now();
+        }
+    }
+    for f in &files {
+        f.sync_all().unwrap();
+    }
+    let dt = t0.elapsed().as_secs_f64();
+    std::fs::remove_dir_all(&sdir).unwrap();
     dt
 }
 
@@ -205,11 +232,12 @@ fn main() {
     };
     std::fs::create_dir_all(&dir).unwrap();
     let (msgs, devices) = schedule(seconds);
-    let bytes = encoded_bytes(&msgs);
+    let sizes = encoded_sizes(&msgs);
+    let bytes: u64 = sizes.iter().map(|&n| n as u64).sum();
     let pool_rss = peak_rss_mib();
     println!("load: {} messages, {:.1} MB of CDR for {seconds} s of data = {:.1} MB/s; frame pool + schedule RSS {:.0} MiB",
         msgs.len(), bytes as f64 / 1e6, bytes as f64 / 1e6 / seconds, pool_rss);
-    let mut ratios = Vec::new();
+    let (mut ratios, mut ratios_pattern) = (Vec::new(), Vec::new());
     // Deleting gigabytes makes the file system discard (TRIM) them, which slows whatever runs
     // next; let it settle before each timed run and alternate which goes first.
     let settle = || {
@@ -228,13 +256,21 @@ fn main() {
             settle();
             (raw_write(&dir, bytes), rec)
         };
+        settle();
+        let pattern = raw_per_device_write(&dir, &msgs, &sizes, devices.len());
         let ratio = raw / wall;
         ratios.push(ratio);
+        ratios_pattern.push(pattern / wall);
         println!(
-            "rep {rep}: raw write {:.2} s ({:.0} MB/s) | recorder {:.2} s ({:.0} MB/s, {:.2} realtime x), {:.2} CPU s/GB, file {:.1} MB | ratio recorder/raw {:.2}",
-            raw, bytes as f64 / 1e6 / raw, wall, bytes as f64 / 1e6 / wall, seconds / wall, cpu / (bytes as f64 / 1e9), size as f64 / 1e6, ratio
+            "rep {rep}: dd-like raw {:.2} s ({:.0} MB/s) | raw per-device {:.2} s ({:.0} MB/s) | recorder {:.2} s ({:.0} MB/s, {:.2} x real time), {:.2} CPU s/GB, files {:.1} MB | recorder/dd {:.2}, recorder/per-device {:.2}",
+            raw, bytes as f64 / 1e6 / raw, pattern, bytes as f64 / 1e6 / pattern, wall, bytes as f64 / 1e6 / wall, seconds / wall,
+            cpu / (bytes as f64 / 1e9), size as f64 / 1e6, ratio, pattern / wall
         );
     }
     ratios.sort_by(f64::total_cmp);
-    println!("median throughput ratio recorder/raw: {:.2} ({compression:?}); peak RSS {:.0} MiB (of which pool {:.0} MiB)", ratios[ratios.len() / 2], peak_rss_mib(), pool_rss);
+    ratios_pattern.sort_by(f64::total_cmp);
+    println!(
+        "median throughput ratio ({compression:?}): recorder/dd-like raw {:.2}, recorder/raw per-device {:.2}; peak RSS {:.0} MiB (of which pool {:.0} MiB)",
+        ratios[ratios.len() / 2], ratios_pattern[ratios_pattern.len() / 2], peak_rss_mib(), pool_rss
+    );
 }
