@@ -19,6 +19,8 @@ pub struct BoxConfig {
     #[serde(default = "default_data_root")]
     pub data_root: PathBuf,
     #[serde(default)]
+    pub control: ControlConfig,
+    #[serde(default)]
     pub recording: RecordingConfig,
     #[serde(default)]
     pub sim: SimConfig,
@@ -30,6 +32,20 @@ fn default_data_root() -> PathBuf {
     PathBuf::from("/var/lib/sensorbox")
 }
 
+/// The daemon's control socket.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControlConfig {
+    /// Unix stream socket of the control protocol (mode 0660, group `sensorbox`).
+    pub socket: PathBuf,
+}
+
+impl Default for ControlConfig {
+    fn default() -> Self {
+        ControlConfig { socket: PathBuf::from("/run/sensorbox/control.sock") }
+    }
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct RecordingConfig {
@@ -38,12 +54,25 @@ pub struct RecordingConfig {
     pub flush_interval_ms: u64,
     pub fsync_interval_ms: u64,
     pub split: SplitPolicy,
+    /// A recording does not start with less free space than this on the data root, and stops
+    /// cleanly when the free space falls below it, GB (10^9 bytes).
+    pub disk_reserve_gb: f64,
+    /// Samples a device may have waiting for its writer; beyond it samples are dropped and
+    /// counted, never blocking the device.
+    pub queue_depth: usize,
 }
 
 impl Default for RecordingConfig {
     fn default() -> Self {
         let w = WriterOptions::default();
-        RecordingConfig { chunk_bytes: w.chunk_bytes, flush_interval_ms: w.flush_interval_ms, fsync_interval_ms: w.fsync_interval_ms, split: w.split }
+        RecordingConfig {
+            chunk_bytes: w.chunk_bytes,
+            flush_interval_ms: w.flush_interval_ms,
+            fsync_interval_ms: w.fsync_interval_ms,
+            split: w.split,
+            disk_reserve_gb: 5.0,
+            queue_depth: 512,
+        }
     }
 }
 
@@ -199,6 +228,12 @@ impl BoxConfig {
                 "recording.flush_interval_ms = {}: must be 1..=1000 (a killed writer loses up to this much of a slow stream)",
                 self.recording.flush_interval_ms
             ));
+        }
+        if self.recording.queue_depth < 8 {
+            return Err(format!("recording.queue_depth = {}: must be at least 8", self.recording.queue_depth));
+        }
+        if !(self.recording.disk_reserve_gb >= 0.0) {
+            return Err(format!("recording.disk_reserve_gb = {}: must be zero or positive", self.recording.disk_reserve_gb));
         }
         if !(0.0..=0.5).contains(&self.sim.frame_drop_probability) {
             return Err(format!("sim.frame_drop_probability = {}: must be within 0..=0.5", self.sim.frame_drop_probability));

@@ -2,3 +2,4 @@
 //! the session lifecycle and the control socket.
 
 pub mod device;
+pub mod simdev;

@@ -210,6 +210,9 @@ impl DeviceWriter {
             .compression_level(1)
             // Compression runs on the writer thread; extra zstd workers only compete for the cores.
             .compression_threads(0)
+            // Chunk CRCs stay: `recover` and readers use them to reject a damaged chunk. The
+            // data-section CRC would hash every byte a second time for no reader's benefit.
+            .calculate_data_section_crc(false)
             .chunk_size(Some(self.opts.chunk_bytes));
         let writer = options
             .create(BufWriter::with_capacity(1 << 20, file))

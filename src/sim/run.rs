@@ -81,7 +81,7 @@ fn arc(s: &str) -> Arc<str> {
     Arc::from(s)
 }
 
-fn profile_name(p: &D435Profile) -> &'static str {
+pub(crate) fn profile_name(p: &D435Profile) -> &'static str {
     if *p == D435Profile::full() {
         "full"
     } else if *p == D435Profile::small() {
@@ -105,7 +105,7 @@ fn to_intrinsics(k: &CameraIntrinsics) -> Intrinsics {
 }
 
 /// Intrinsics of one of a D435's streams (`color`, `depth`, `infra1`, `infra2`).
-fn stream_intrinsics(p: &D435Profile, stream: &str) -> Intrinsics {
+pub(crate) fn stream_intrinsics(p: &D435Profile, stream: &str) -> Intrinsics {
     match stream {
         "color" => to_intrinsics(&p.color_intrinsics()),
         // Depth is registered to the left imager; both imagers share the rectified intrinsics.
@@ -114,7 +114,7 @@ fn stream_intrinsics(p: &D435Profile, stream: &str) -> Intrinsics {
 }
 
 /// Pose of a stream's optical frame in the camera's `<cam>_link`.
-fn stream_pose_in_link(stream: &str) -> Pose {
+pub(crate) fn stream_pose_in_link(stream: &str) -> Pose {
     let depth = Pose::new(crate::geom::Vec3::ZERO, optical_in_link());
     match stream {
         "color" => depth.compose(&camera::depth_from_color()),
@@ -124,11 +124,11 @@ fn stream_pose_in_link(stream: &str) -> Pose {
 }
 
 /// What a device contributes to the manifest and to its file.
-struct DevicePlan {
-    name: String,
-    info: DeviceInfo,
-    streams: Vec<(StreamDef, StreamInfo)>,
-    frames: Vec<StaticTransform>,
+pub(crate) struct DevicePlan {
+    pub name: String,
+    pub info: DeviceInfo,
+    pub streams: Vec<(StreamDef, StreamInfo)>,
+    pub frames: Vec<StaticTransform>,
 }
 
 fn stream(topic: &str, ty: &str, qos: Qos, device: &str, frame: &str, rate: f64, domain: TimeDomain) -> (StreamDef, StreamInfo) {
@@ -168,9 +168,9 @@ const GNSS_RATE: f64 = 10.0;
 const TRUTH_RATE: f64 = 100.0;
 
 /// Camera stream names in realsense-ros order.
-const CAMERA_STREAMS: [&str; 4] = ["color", "depth", "infra1", "infra2"];
+pub(crate) const CAMERA_STREAMS: [&str; 4] = ["color", "depth", "infra1", "infra2"];
 
-fn camera_topics(cam: &str, s: &str) -> (String, String) {
+pub(crate) fn camera_topics(cam: &str, s: &str) -> (String, String) {
     let image = match s {
         "color" => format!("/{cam}/color/image_raw"),
         other => format!("/{cam}/{other}/image_rect_raw"),
@@ -178,7 +178,7 @@ fn camera_topics(cam: &str, s: &str) -> (String, String) {
     (image, format!("/{cam}/{s}/camera_info"))
 }
 
-fn plan_device(d: &DeviceConfig, profile: &D435Profile) -> Result<DevicePlan, SimError> {
+pub(crate) fn plan_device(d: &DeviceConfig, profile: &D435Profile) -> Result<DevicePlan, SimError> {
     let name = d.name.as_str();
     let link = format!("{name}_link");
     let mut frames = vec![StaticTransform { parent: "sb".into(), child: link.clone(), pose: d.mount.pose() }];
