@@ -13,3 +13,4 @@ pub mod geodesy;
 pub mod timesync;
 pub mod config;
 pub mod daemon;
+pub mod ctl;

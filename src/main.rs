@@ -3,12 +3,12 @@
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use clap::{Parser, Subcommand};
 
 use sensorbox::config::{BoxConfig, SimProfile};
 use sensorbox::session::inspect::{self, InspectReport};
-use sensorbox::session::manifest::{Manifest, MANIFEST_FILE};
+use sensorbox::session::manifest::Manifest;
 use sensorbox::session::recover;
 use sensorbox::sim::run::{self as simrun, SimOptions};
 
@@ -52,7 +52,29 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
-    /// Run the simulated box into a session and show what it recorded.
+    /// The acquisition daemon: opens every configured device, records on command (control socket).
+    Daemon {
+        /// Box configuration (default: the built-in simulated box, config/sim.toml).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Control socket (overrides the config's [control] socket).
+        #[arg(long)]
+        socket: Option<PathBuf>,
+        /// Where sessions go (overrides the config's data_root).
+        #[arg(long)]
+        data_root: Option<PathBuf>,
+    },
+    /// Talk to a running daemon: status, devices, start, stop, split, mark, snapshot, watch.
+    Ctl {
+        #[arg(long, env = "SENSORBOX_SOCKET", default_value = "/run/sensorbox/control.sock")]
+        socket: PathBuf,
+        /// Print the daemon's JSON replies as they are.
+        #[arg(long, global = true)]
+        json: bool,
+        #[command(subcommand)]
+        command: CtlCommand,
+    },
+    /// Run the simulated box through the daemon into a session and show what it recorded.
     Demo {
         #[arg(long, default_value = "out")]
         out: PathBuf,
@@ -65,9 +87,42 @@ enum Command {
     },
 }
 
+#[derive(Subcommand)]
+enum CtlCommand {
+    /// Per device: state, rate, last-sample age, drops, queue, RTK state.
+    Status,
+    /// Models, serials, firmware and streams of the devices.
+    Devices,
+    /// Start a recording.
+    Start {
+        #[arg(long, default_value = "session")]
+        name: String,
+        #[arg(long, default_value = "")]
+        notes: String,
+    },
+    /// Stop the recording (files finished).
+    Stop,
+    /// Continue every device in a new file, without a gap.
+    Split,
+    /// Write a labelled event into the session.
+    Mark { text: String },
+    /// Save the newest images (colour, metric depth, IR), pose and fix.
+    Snapshot {
+        #[arg(long)]
+        dir: Option<String>,
+    },
+    /// Print events as they happen (recording started/stopped, split, device lost/back, drops, disk low).
+    Watch,
+}
+
 fn init_logging() {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).init();
+    // Under systemd, stderr goes to the journal, which stamps lines itself: no colours, no time.
+    if std::env::var_os("JOURNAL_STREAM").is_some() {
+        tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).with_ansi(false).without_time().init();
+    } else {
+        tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).init();
+    }
 }
 
 fn main() -> ExitCode {
@@ -108,17 +163,11 @@ fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Recover { session, json } => recover_cmd(&session, json),
-        Command::Demo { out, duration, profile, seed } => {
-            let mut cfg = BoxConfig::simulated();
-            cfg.sim.profile = profile;
-            cfg.sim.seed = seed;
-            eprintln!("sensorbox demo: simulated vineyard loop, {duration} s, {profile:?} camera profile, seed {seed}");
-            let outcome = simrun::run(&SimOptions { out_root: out, name: "demo".into(), duration: Some(duration), config: cfg })?;
-            println!("session: {}\n", outcome.session_dir.display());
-            let report = inspect_path(&outcome.session_dir)?;
-            print_report(&report, false)?;
-            Ok(ExitCode::SUCCESS)
+        Command::Daemon { config, socket, data_root } => {
+            Ok(ExitCode::from(sensorbox::daemon::service::run(config.as_deref(), socket, data_root) as u8))
         }
+        Command::Ctl { socket, json, command } => Ok(ctl_cmd(&socket, json, command)),
+        Command::Demo { out, duration, profile, seed } => demo(out, duration, profile, seed),
     }
 }
 
@@ -147,30 +196,8 @@ fn print_report(report: &InspectReport, json: bool) -> Result<()> {
 }
 
 fn recover_cmd(session: &Path, json: bool) -> Result<ExitCode> {
-    if !session.join(MANIFEST_FILE).is_file() {
-        bail!("{} is not a session: it has no {MANIFEST_FILE}", session.display());
-    }
-    let reports = recover::recover_session(session).with_context(|| format!("recovering {}", session.display()))?;
-    let lost = reports.iter().any(|(_, r)| r.lost_anything());
-    // The manifest of a crashed session has no stop time; record what recovery did.
-    if let Ok(mut m) = Manifest::load(session) {
-        let replaced = reports.iter().filter(|(_, r)| matches!(r.action, recover::RecoverAction::Replaced { .. })).count();
-        if replaced > 0 || !m.session.finished {
-            let last = reports.iter().filter_map(|(_, r)| r.last_ns).max();
-            if m.session.stop_ns.is_none() {
-                if let Some(l) = last {
-                    m.session.stop_ns = Some(l as i64);
-                    m.session.stop_utc = Some(sensorbox::timefmt::iso8601(l as i64));
-                }
-            }
-            m.session.recovered = Some(format!(
-                "{replaced} file(s) recovered by sensorbox {}{}",
-                env!("CARGO_PKG_VERSION"),
-                if lost { "; data lost at the end of unfinished chunks (see recover report)" } else { "" }
-            ));
-            m.store(session)?;
-        }
-    }
+    let (reports, lost) = sensorbox::session::recording::recover_session_and_manifest(session)
+        .map_err(|e| anyhow::anyhow!("recovering {}: {e}", session.display()))?;
     if json {
         let v: Vec<_> = reports.iter().map(|(_, r)| r).collect();
         println!("{}", serde_json::to_string_pretty(&v)?);
@@ -189,4 +216,111 @@ fn recover_cmd(session: &Path, json: bool) -> Result<ExitCode> {
         }
     }
     Ok(if lost { ExitCode::from(3) } else { ExitCode::SUCCESS })
+}
+
+fn ctl_cmd(socket: &Path, json: bool, command: CtlCommand) -> ExitCode {
+    use sensorbox::ctl;
+    use serde_json::json;
+    let req = match &command {
+        CtlCommand::Status => json!({"cmd": "status"}),
+        CtlCommand::Devices => json!({"cmd": "devices"}),
+        CtlCommand::Start { name, notes } => json!({"cmd": "start", "name": name, "notes": notes}),
+        CtlCommand::Stop => json!({"cmd": "stop"}),
+        CtlCommand::Split => json!({"cmd": "split"}),
+        CtlCommand::Mark { text } => json!({"cmd": "mark", "text": text}),
+        CtlCommand::Snapshot { dir } => json!({"cmd": "snapshot", "dir": dir}),
+        CtlCommand::Watch => {
+            let r = ctl::watch(socket, |v| {
+                println!("{}", if json { v.to_string() } else { ctl::render(v) });
+                true
+            });
+            return match r {
+                Ok(()) => ExitCode::SUCCESS,
+                Err(e) => {
+                    eprintln!("error: {e}");
+                    ExitCode::from(ctl::EXIT_NO_CONNECTION as u8)
+                }
+            };
+        }
+    };
+    match ctl::request(socket, &req) {
+        Ok(reply) => {
+            println!("{}", if json { serde_json::to_string_pretty(&reply).unwrap() } else { ctl::render(&reply) });
+            if reply["class"] == "ERROR" {
+                ExitCode::from(ctl::EXIT_ERROR_REPLY as u8)
+            } else {
+                ExitCode::SUCCESS
+            }
+        }
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(ctl::EXIT_NO_CONNECTION as u8)
+        }
+    }
+}
+
+/// The whole system on the simulated box: the daemon is started as a service would be, a
+/// recording is started and stopped through its control socket, and the session is summarised.
+fn demo(out: PathBuf, duration: f64, profile: SimProfile, seed: u64) -> Result<ExitCode> {
+    use sensorbox::ctl;
+    use serde_json::json;
+    use std::time::{Duration, Instant};
+    if !(duration > 0.0) {
+        bail!("--duration {duration}: must be positive");
+    }
+    std::fs::create_dir_all(&out)?;
+    let out = out.canonicalize()?;
+    let socket = out.join("demo.sock");
+    let mut cfg_text = sensorbox::config::SIM_CONFIG.to_string();
+    cfg_text = cfg_text.replace("profile = \"small\"", &format!("profile = \"{}\"", match profile { SimProfile::Full => "full", SimProfile::Small => "small" }));
+    cfg_text = cfg_text.replace("seed = 1\n", &format!("seed = {seed}\n"));
+    let cfg_path = out.join("demo-config.toml");
+    std::fs::write(&cfg_path, cfg_text)?;
+    eprintln!("sensorbox demo: starting the daemon on the simulated box ({profile:?} camera profile, seed {seed})");
+    let exe = std::env::current_exe()?;
+    let mut child = std::process::Command::new(exe)
+        .arg("daemon").arg("--config").arg(&cfg_path).arg("--socket").arg(&socket).arg("--data-root").arg(&out)
+        .spawn()?;
+    let result = (|| -> Result<PathBuf> {
+        let t0 = Instant::now();
+        // Ready when every device streams.
+        loop {
+            if let Ok(s) = ctl::request(&socket, &json!({"cmd": "status"})) {
+                let devices = s["devices"].as_array().cloned().unwrap_or_default();
+                if !devices.is_empty() && devices.iter().all(|d| d["state"] == "streaming" && d["streams"].as_array().is_some_and(|a| !a.is_empty())) {
+                    break;
+                }
+            }
+            if let Some(st) = child.try_wait()? {
+                bail!("the daemon exited early ({st})");
+            }
+            if t0.elapsed() > Duration::from_secs(120) {
+                bail!("the simulated devices did not start within 120 s");
+            }
+            std::thread::sleep(Duration::from_millis(200));
+        }
+        let started = ctl::request(&socket, &json!({"cmd": "start", "name": "demo", "notes": "sensorbox demo on the simulated box"})).map_err(anyhow::Error::msg)?;
+        if started["class"] != "ACK" {
+            bail!("start refused: {}", started["message"]);
+        }
+        eprintln!("recording {} for {duration} s (real time)...", started["session"].as_str().unwrap_or("?"));
+        std::thread::sleep(Duration::from_secs_f64(duration / 2.0));
+        ctl::request(&socket, &json!({"cmd": "mark", "text": "half way"})).map_err(anyhow::Error::msg)?;
+        std::thread::sleep(Duration::from_secs_f64(duration / 2.0));
+        let status = ctl::request(&socket, &json!({"cmd": "status"})).map_err(anyhow::Error::msg)?;
+        eprint!("{}", ctl::render(&status));
+        let stopped = ctl::request(&socket, &json!({"cmd": "stop"})).map_err(anyhow::Error::msg)?;
+        if stopped["class"] != "ACK" {
+            bail!("stop refused: {}", stopped["message"]);
+        }
+        Ok(PathBuf::from(stopped["dir"].as_str().unwrap_or_default()))
+    })();
+    // SIGTERM: the daemon finishes whatever is open and exits.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let _ = child.wait();
+    let session = result?;
+    println!("session: {}\n", session.display());
+    let report = inspect_path(&session)?;
+    print_report(&report, false)?;
+    Ok(ExitCode::SUCCESS)
 }

@@ -1,5 +1,11 @@
 //! The acquisition daemon: one producer thread per device, bounded queues, writer threads,
 //! the session lifecycle and the control socket.
 
+pub mod control;
+pub mod core;
 pub mod device;
+pub mod events;
+pub mod notify;
+pub mod pipeline;
+pub mod service;
 pub mod simdev;

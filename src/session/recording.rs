@@ -125,3 +125,38 @@ impl Recording {
         Ok(self.manifest)
     }
 }
+
+/// Recovers the unfinished files of a session (see `recover::recover_session`) and records in
+/// its manifest what was done. Returns the per-file reports and whether anything was lost.
+pub fn recover_session_and_manifest(
+    dir: &Path,
+) -> Result<(Vec<(PathBuf, crate::session::recover::RecoverReport)>, bool), Box<dyn std::error::Error + Send + Sync>> {
+    use crate::session::recover::{recover_session, RecoverAction};
+    if !dir.join(crate::session::manifest::MANIFEST_FILE).is_file() {
+        return Err(Box::new(ManifestError::NotASession { dir: dir.to_path_buf() }));
+    }
+    let reports = recover_session(dir)?;
+    let lost = reports.iter().any(|(_, r)| r.lost_anything());
+    let mut m = Manifest::load(dir)?;
+    let replaced = reports.iter().filter(|(_, r)| matches!(r.action, RecoverAction::Replaced { .. })).count();
+    if replaced > 0 || !m.session.finished {
+        if m.session.stop_ns.is_none() {
+            if let Some(last) = reports.iter().filter_map(|(_, r)| r.last_ns).max() {
+                m.session.stop_ns = Some(last as i64);
+                m.session.stop_utc = Some(timefmt::iso8601(last as i64));
+            }
+        }
+        m.session.recovered = Some(format!(
+            "{replaced} file(s) recovered by sensorbox {}{}",
+            env!("CARGO_PKG_VERSION"),
+            if lost { "; data at the end of unfinished chunks was lost (see the recover report)" } else { "" }
+        ));
+        m.store(dir)?;
+    }
+    Ok((reports, lost))
+}
+
+/// For the daemon at start: recover a session left unfinished; true when data was lost.
+pub fn recover_unfinished(dir: &Path) -> Result<bool, Box<dyn std::error::Error + Send + Sync>> {
+    recover_session_and_manifest(dir).map(|(_, lost)| lost)
+}

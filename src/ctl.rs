@@ -1,0 +1,113 @@
+//! `sensorbox ctl`: the control protocol's command-line client.
+
+use std::io::{BufRead, BufReader, Write};
+use std::os::unix::net::UnixStream;
+use std::path::Path;
+
+use serde_json::Value;
+
+/// Exit statuses: 0 success, 1 an `ERROR` reply, 2 no connection.
+pub const EXIT_ERROR_REPLY: i32 = 1;
+pub const EXIT_NO_CONNECTION: i32 = 2;
+
+pub fn connect(socket: &Path) -> Result<UnixStream, String> {
+    UnixStream::connect(socket).map_err(|e| format!("cannot connect to the daemon at {}: {e} (is `sensorbox daemon` running? --socket PATH)", socket.display()))
+}
+
+/// Sends one request and reads one reply.
+pub fn request(socket: &Path, req: &Value) -> Result<Value, String> {
+    let mut s = connect(socket)?;
+    let mut line = serde_json::to_vec(req).unwrap();
+    line.push(b'\n');
+    s.write_all(&line).map_err(|e| format!("sending to {}: {e}", socket.display()))?;
+    let mut reader = BufReader::new(s);
+    let mut reply = String::new();
+    reader.read_line(&mut reply).map_err(|e| format!("reading from {}: {e}", socket.display()))?;
+    serde_json::from_str(&reply).map_err(|e| format!("the daemon sent something that is not JSON ({e}): {reply:?}"))
+}
+
+/// Streams `watch` events to `f` until the connection ends or `f` returns false.
+pub fn watch(socket: &Path, mut f: impl FnMut(&Value) -> bool) -> Result<(), String> {
+    let mut s = connect(socket)?;
+    s.write_all(b"{\"cmd\":\"watch\"}\n").map_err(|e| e.to_string())?;
+    for line in BufReader::new(s).lines() {
+        let line = line.map_err(|e| e.to_string())?;
+        let v: Value = serde_json::from_str(&line).map_err(|e| e.to_string())?;
+        if v["class"] == "HEARTBEAT" {
+            continue;
+        }
+        if !f(&v) {
+            break;
+        }
+    }
+    Ok(())
+}
+
+/// Human-readable form of a reply.
+pub fn render(v: &Value) -> String {
+    match v["class"].as_str() {
+        Some("STATUS") => render_status(v),
+        Some("ERROR") => format!("error: {}", v["message"].as_str().unwrap_or("?")),
+        Some("EVENT") => format!(
+            "{} {}{}: {}",
+            v["utc"].as_str().unwrap_or(""),
+            v["event"].as_str().unwrap_or("?"),
+            v["device"].as_str().map(|d| format!(" [{d}]")).unwrap_or_default(),
+            v["text"].as_str().unwrap_or("")
+        ),
+        Some("DEVICES") => v["devices"]
+            .as_array()
+            .map(|a| {
+                a.iter()
+                    .map(|d| format!("{:<14} {:<18} {:<24} serial {:<16} fw {}", d["name"].as_str().unwrap_or(""), d["kind"].as_str().unwrap_or(""), d["model"].as_str().unwrap_or("-"), d["serial"].as_str().unwrap_or("-"), d["firmware"].as_str().unwrap_or("-")))
+                    .collect::<Vec<_>>()
+                    .join("\n")
+            })
+            .unwrap_or_default(),
+        _ => {
+            let mut s = format!("ok: {}", v["cmd"].as_str().unwrap_or(""));
+            for k in ["session", "dir", "seconds", "text"] {
+                if let Some(x) = v.get(k).filter(|x| !x.is_null()) {
+                    s.push_str(&format!(" {k}={}", x.as_str().map(str::to_string).unwrap_or_else(|| x.to_string())));
+                }
+            }
+            if let Some(f) = v.get("failures").and_then(Value::as_array).filter(|f| !f.is_empty()) {
+                s.push_str(&format!("\nwarnings: {}", f.iter().filter_map(Value::as_str).collect::<Vec<_>>().join("; ")));
+            }
+            s
+        }
+    }
+}
+
+fn render_status(v: &Value) -> String {
+    let mut out = String::new();
+    match v["recording"].as_object() {
+        Some(r) => out.push_str(&format!("recording {} for {} s in {}\n", r["session"].as_str().unwrap_or("?"), r["elapsed_s"], r["dir"].as_str().unwrap_or("?"))),
+        None => out.push_str("idle (not recording)\n"),
+    }
+    if let Some(free) = v["disk"]["free_gb"].as_f64() {
+        out.push_str(&format!("disk: {free:.1} GB free (reserve {} GB)\n", v["disk"]["reserve_gb"]));
+    }
+    out.push_str(&format!("{:<14} {:<12} {:>9} {:>9} {:>8} {:>8}  {}\n", "device", "state", "rate Hz", "age s", "drops", "queue", "rtk"));
+    for d in v["devices"].as_array().into_iter().flatten() {
+        let streams = d["streams"].as_array().cloned().unwrap_or_default();
+        let rate: f64 = streams.iter().filter_map(|s| s["rate_hz"].as_f64()).sum();
+        let age = streams.iter().filter_map(|s| s["last_age_s"].as_f64()).fold(f64::NAN, f64::min);
+        let drops = d["source_drops"].as_u64().unwrap_or(0) + d["queue_drops"].as_u64().unwrap_or(0);
+        let state = d["state"].as_str().unwrap_or("?");
+        out.push_str(&format!(
+            "{:<14} {:<12} {:>9.1} {:>9} {:>8} {:>8}  {}\n",
+            d["name"].as_str().unwrap_or("?"),
+            state.split(':').next().unwrap_or(state),
+            rate,
+            if age.is_nan() { "-".to_string() } else { format!("{age:.3}") },
+            drops,
+            format!("{}/{}", d["queue_max"], d["queue_capacity"]),
+            d["rtk"].as_str().map(|r| format!("{r} (h_acc {:.3} m)", d["h_acc_m"].as_f64().unwrap_or(f64::NAN))).unwrap_or_default()
+        ));
+        if state.contains(':') {
+            out.push_str(&format!("    {state}\n"));
+        }
+    }
+    out
+}

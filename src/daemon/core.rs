@@ -1,0 +1,425 @@
+//! The daemon's state: its devices, the recording in progress and the commands that act on
+//! them (start, stop, split, mark, snapshot, status).
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::Ordering;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use crossbeam_channel::bounded;
+use serde_json::{json, Value};
+use tracing::{error, info, warn};
+
+use super::device::DeviceError;
+use super::events::Events;
+use super::pipeline::{spawn_device, DeviceRuntime, Factory, WriterCmd};
+use super::simdev;
+use crate::config::{BoxConfig, DeviceConfig, DeviceKind};
+use crate::sample::{HostTime, PixelFormat};
+use crate::session::manifest::{Manifest, MANIFEST_FILE};
+use crate::session::recording::{self, Recording};
+use crate::sim::world::SimWorld;
+use crate::timefmt;
+
+/// A command's failure, as the control protocol reports it.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct CommandError(pub String);
+
+struct Active {
+    recording: Recording,
+    started: Instant,
+}
+
+pub struct Daemon {
+    pub config: BoxConfig,
+    pub config_path: String,
+    pub data_root: PathBuf,
+    pub devices: Vec<Arc<DeviceRuntime>>,
+    pub events: Arc<Events>,
+    active: Mutex<Option<Active>>,
+    pub started: Instant,
+}
+
+/// Free bytes for unprivileged users on the file system holding `path`.
+pub fn free_bytes(path: &Path) -> Option<u64> {
+    let c = std::ffi::CString::new(path.as_os_str().as_encoded_bytes()).ok()?;
+    let mut s: libc::statvfs = unsafe { std::mem::zeroed() };
+    // SAFETY: statvfs writes into the struct we own; the path is NUL-terminated.
+    if unsafe { libc::statvfs(c.as_ptr(), &mut s) } != 0 {
+        return None;
+    }
+    Some(s.f_bavail as u64 * s.f_frsize as u64)
+}
+
+fn factory_for(cfg: &DeviceConfig, world: Option<Arc<SimWorld>>) -> Factory {
+    let cfg = cfg.clone();
+    Box::new(move || match cfg.kind {
+        DeviceKind::SimD435 | DeviceKind::SimT265 | DeviceKind::SimMti300 | DeviceKind::SimZedF9p | DeviceKind::SimGroundTruth => {
+            simdev::open(&cfg, world.clone().expect("a simulated world exists for sim kinds"))
+        }
+        DeviceKind::D435 | DeviceKind::T265 => Err(DeviceError::NotBuiltIn {
+            device: cfg.name.clone(),
+            kind: cfg.kind.as_str().into(),
+            why: "RealSense support (realsense-rust behind the `realsense` cargo feature) is not in this build".into(),
+        }),
+        DeviceKind::Mti300 | DeviceKind::ZedF9p => Err(DeviceError::NotBuiltIn {
+            device: cfg.name.clone(),
+            kind: cfg.kind.as_str().into(),
+            why: "the serial device driver is not wired into this build yet".into(),
+        }),
+    })
+}
+
+impl Daemon {
+    /// Opens every configured device (each streams from now on) and recovers sessions a crash
+    /// left unfinished.
+    pub fn start(config: BoxConfig, config_path: &str, data_root: PathBuf) -> Result<Arc<Daemon>, CommandError> {
+        std::fs::create_dir_all(&data_root).map_err(|e| CommandError(format!("cannot create the data root {}: {e}", data_root.display())))?;
+        let events = Arc::new(Events::default());
+        let needs_world = config.devices.iter().any(|d| d.kind.as_str().starts_with("sim-"));
+        let world = needs_world.then(|| {
+            let now = HostTime::now();
+            Arc::new(SimWorld::new(&config.sim, None, now))
+        });
+        let queue = config.recording.queue_depth;
+        let devices = config
+            .devices
+            .iter()
+            .map(|d| {
+                // Cameras: a frame set is 8 samples; keep the queue in frames comparable.
+                spawn_device(&d.name, d.kind.as_str(), factory_for(d, world.clone()), queue, events.clone())
+            })
+            .collect();
+        let daemon = Arc::new(Daemon {
+            config,
+            config_path: config_path.to_string(),
+            data_root,
+            devices,
+            events,
+            active: Mutex::new(None),
+            started: Instant::now(),
+        });
+        daemon.recover_unfinished();
+        Ok(daemon)
+    }
+
+    /// True once every device has left the `opening` state.
+    pub fn devices_settled(&self) -> bool {
+        self.devices.iter().all(|d| *d.state.lock().unwrap() != super::pipeline::DeviceState::Opening)
+    }
+
+    fn recover_unfinished(&self) {
+        let Ok(entries) = std::fs::read_dir(&self.data_root) else { return };
+        for e in entries.flatten() {
+            let dir = e.path();
+            if !dir.join(MANIFEST_FILE).is_file() {
+                continue;
+            }
+            let Ok(m) = Manifest::load(&dir) else { continue };
+            if m.session.finished || m.session.recovered.is_some() {
+                continue;
+            }
+            match recording::recover_unfinished(&dir) {
+                Ok(lost) => {
+                    let text = format!("{} recovered after an unclean stop{}", dir.display(), if lost { "; data at the end of unfinished chunks was lost" } else { "" });
+                    warn!("{text}");
+                    self.events.publish("session-recovered", None, &text);
+                }
+                Err(e) => error!("{}: could not recover the unfinished session: {e}", dir.display()),
+            }
+        }
+    }
+
+    pub fn is_recording(&self) -> bool {
+        self.active.lock().unwrap().is_some()
+    }
+
+    pub fn start_recording(&self, name: &str, notes: &str) -> Result<Value, CommandError> {
+        let mut active = self.active.lock().unwrap();
+        if let Some(a) = active.as_ref() {
+            return Err(CommandError(format!("already recording session {} (stop it first)", a.recording.manifest.session.id)));
+        }
+        let reserve = (self.config.recording.disk_reserve_gb * 1e9) as u64;
+        match free_bytes(&self.data_root) {
+            Some(free) if free < reserve => {
+                return Err(CommandError(format!(
+                    "only {:.1} GB free on {} (reserve {:.1} GB): not starting a recording",
+                    free as f64 / 1e9,
+                    self.data_root.display(),
+                    reserve as f64 / 1e9
+                )))
+            }
+            None => warn!("cannot read the free space of {}", self.data_root.display()),
+            _ => {}
+        }
+        let mut manifest = Manifest::default();
+        manifest.config = toml::Table::try_from(&self.config).unwrap_or_default();
+        manifest.session.simulated = self.config.devices.iter().any(|d| d.kind.as_str().starts_with("sim-"));
+        manifest.session.seed = manifest.session.simulated.then_some(self.config.sim.seed);
+        let mut plans = Vec::new();
+        for d in &self.devices {
+            let desc = d.desc.lock().unwrap().clone();
+            match desc {
+                Some(desc) => {
+                    manifest.devices.insert(desc.name.clone(), desc.info.clone());
+                    for (def, info) in &desc.streams {
+                        manifest.streams.insert(def.topic.clone(), info.clone());
+                    }
+                    manifest.frames.extend(desc.frames.iter().cloned());
+                    plans.push((d.clone(), desc));
+                }
+                None => warn!(device = d.name, state = d.state.lock().unwrap().label(), "device not open: not in this recording"),
+            }
+        }
+        let now = HostTime::now();
+        let rec = Recording::create(&self.data_root, name, notes, "sensorbox daemon", now, manifest).map_err(|e| CommandError(e.to_string()))?;
+        let mut failures = Vec::new();
+        for (d, desc) in &plans {
+            let compression = self.config.devices.iter().find(|c| c.name == d.name).map(|c| c.compression).unwrap_or_default();
+            let opts = self.config.recording.writer_options(compression);
+            let (tx, rx) = bounded(1);
+            let streams = desc.streams.iter().map(|(s, _)| s.clone()).collect();
+            let _ = d.cmd.send(WriterCmd::Open { dir: rec.dir.clone(), opts, streams, frames: desc.frames.clone(), reply: tx });
+            match rx.recv_timeout(Duration::from_secs(10)) {
+                Ok(Ok(())) => {}
+                Ok(Err(e)) => failures.push(format!("{}: {e}", d.name)),
+                Err(_) => failures.push(format!("{}: writer did not answer", d.name)),
+            }
+        }
+        let id = rec.manifest.session.id.clone();
+        let dir = rec.dir.clone();
+        self.events.journal.lock().unwrap().clear();
+        *active = Some(Active { recording: rec, started: Instant::now() });
+        drop(active);
+        info!(session = id, "recording started");
+        self.events.publish("recording-started", None, &id);
+        for f in &failures {
+            self.events.publish("write-error", None, f);
+        }
+        Ok(json!({"session": id, "dir": dir, "failures": failures}))
+    }
+
+    pub fn stop_recording(&self, why: &str) -> Result<Value, CommandError> {
+        let Some(mut a) = self.active.lock().unwrap().take() else {
+            return Err(CommandError("not recording".into()));
+        };
+        let mut all_ok = true;
+        let mut failures = Vec::new();
+        for d in &self.devices {
+            if !a.recording.manifest.devices.contains_key(&d.name) {
+                continue;
+            }
+            let (tx, rx) = bounded(1);
+            let _ = d.cmd.send(WriterCmd::Close { reply: tx });
+            match rx.recv_timeout(Duration::from_secs(30)) {
+                Ok(Ok(summary)) => a.recording.apply_summary(&summary),
+                Ok(Err(e)) => {
+                    all_ok = false;
+                    failures.push(format!("{}: {e}", d.name));
+                }
+                Err(_) => {
+                    all_ok = false;
+                    failures.push(format!("{}: writer did not finish in 30 s", d.name));
+                }
+            }
+            if let Some(dev) = a.recording.manifest.devices.get_mut(&d.name) {
+                dev.drops_queue = d.queue_drops.load(Ordering::Relaxed);
+            }
+        }
+        for (t, kind, dev, text) in self.events.journal.lock().unwrap().drain(..) {
+            a.recording.add_event(t, &kind, dev.as_deref(), &text);
+        }
+        let id = a.recording.manifest.session.id.clone();
+        let dir = a.recording.dir.clone();
+        let elapsed = a.started.elapsed().as_secs_f64();
+        a.recording.finish(HostTime::now(), all_ok && failures.is_empty()).map_err(|e| CommandError(e.to_string()))?;
+        info!(session = id, seconds = elapsed, why, "recording stopped");
+        self.events.publish("recording-stopped", None, &format!("{id} ({why})"));
+        Ok(json!({"session": id, "dir": dir, "seconds": elapsed, "failures": failures}))
+    }
+
+    pub fn split(&self) -> Result<Value, CommandError> {
+        let active = self.active.lock().unwrap();
+        let Some(a) = active.as_ref() else { return Err(CommandError("not recording".into())) };
+        let mut files = serde_json::Map::new();
+        for d in &self.devices {
+            if !a.recording.manifest.devices.contains_key(&d.name) {
+                continue;
+            }
+            let (tx, rx) = bounded(1);
+            let _ = d.cmd.send(WriterCmd::Split { reply: tx });
+            match rx.recv_timeout(Duration::from_secs(30)) {
+                Ok(Ok(f)) => {
+                    files.insert(d.name.clone(), json!(f));
+                }
+                Ok(Err(e)) => return Err(CommandError(format!("{}: split failed: {e}", d.name))),
+                Err(_) => return Err(CommandError(format!("{}: writer did not answer", d.name))),
+            }
+        }
+        drop(active);
+        self.events.publish("split", None, "every device continues in a new file");
+        Ok(json!({"files": files}))
+    }
+
+    pub fn mark(&self, text: &str) -> Result<Value, CommandError> {
+        let mut active = self.active.lock().unwrap();
+        let Some(a) = active.as_mut() else { return Err(CommandError("not recording: a mark belongs to a session".into())) };
+        let now = HostTime::now().real_ns as i64;
+        a.recording.add_event(now, "mark", None, text);
+        // Persist at once: a mark survives a crash of the recording.
+        a.recording.manifest.store(&a.recording.dir).map_err(|e| CommandError(e.to_string()))?;
+        let id = a.recording.manifest.session.id.clone();
+        drop(active);
+        self.events.publish("mark", None, text);
+        Ok(json!({"session": id, "time_ns": now, "text": text}))
+    }
+
+    pub fn status(&self) -> Value {
+        let active = self.active.lock().unwrap();
+        let recording = active.as_ref().map(|a| {
+            json!({
+                "session": a.recording.manifest.session.id,
+                "dir": a.recording.dir,
+                "since_utc": a.recording.manifest.session.start_utc,
+                "elapsed_s": (a.started.elapsed().as_secs_f64() * 10.0).round() / 10.0,
+            })
+        });
+        drop(active);
+        let free = free_bytes(&self.data_root);
+        json!({
+            "class": "STATUS",
+            "recording": recording,
+            "uptime_s": self.started.elapsed().as_secs(),
+            "data_root": self.data_root,
+            "disk": {"free_gb": free.map(|f| f as f64 / 1e9), "reserve_gb": self.config.recording.disk_reserve_gb},
+            "devices": self.devices.iter().map(|d| d.status()).collect::<Vec<_>>(),
+        })
+    }
+
+    pub fn devices_info(&self) -> Value {
+        let list: Vec<Value> = self
+            .devices
+            .iter()
+            .map(|d| {
+                let desc = d.desc.lock().unwrap();
+                json!({
+                    "name": d.name,
+                    "kind": d.kind,
+                    "state": d.state.lock().unwrap().label(),
+                    "model": desc.as_ref().map(|x| x.info.model.clone()),
+                    "serial": desc.as_ref().map(|x| x.info.serial.clone()),
+                    "firmware": desc.as_ref().map(|x| x.info.firmware.clone()),
+                    "streams": desc.as_ref().map(|x| x.streams.iter().map(|(s, i)| json!({"topic": s.topic, "type": s.ros_type, "nominal_rate_hz": i.nominal_rate_hz})).collect::<Vec<_>>()),
+                })
+            })
+            .collect();
+        json!({"class": "DEVICES", "devices": list})
+    }
+
+    /// Saves the newest colour, metric depth and IR image of every camera plus the newest pose
+    /// and fix (as the original SensorBox's snapshot button does).
+    pub fn snapshot(&self, dir: Option<&str>) -> Result<Value, CommandError> {
+        let now = HostTime::now().real_ns as i64;
+        let dir = match dir {
+            Some(d) => PathBuf::from(d),
+            None => self.data_root.join("snapshots").join(timefmt::compact(now)),
+        };
+        std::fs::create_dir_all(&dir).map_err(|e| CommandError(format!("cannot create {}: {e}", dir.display())))?;
+        let mut files = Vec::new();
+        let mut extra = serde_json::Map::new();
+        for d in &self.devices {
+            let latest = d.latest.lock().unwrap().clone();
+            let scale = d.desc.lock().unwrap().as_ref().and_then(|x| x.info.depth_scale).unwrap_or(0.001);
+            for (topic, (stamp, img)) in &latest.images {
+                let stem = topic.trim_start_matches('/').replace('/', "_");
+                let path = dir.join(format!("{stem}.png"));
+                write_png(&path, img, scale).map_err(|e| CommandError(format!("{}: {e}", path.display())))?;
+                files.push(json!({"topic": topic, "file": path, "stamp_ns": stamp}));
+            }
+            if let Some((stamp, o)) = &latest.odometry {
+                extra.insert(format!("{}_pose", d.name), json!({"stamp_ns": stamp, "position": o.position, "orientation_wxyz": [o.orientation.w, o.orientation.x, o.orientation.y, o.orientation.z]}));
+            }
+            if let Some((stamp, f)) = &latest.fix {
+                extra.insert(format!("{}_fix", d.name), json!({"stamp_ns": stamp, "lat": f.lat_deg, "lon": f.lon_deg, "height": f.height_m, "h_acc": f.h_acc_m, "v_acc": f.v_acc_m, "carrier": f.carrier}));
+            }
+        }
+        let meta = json!({"time_ns": now, "utc": timefmt::iso8601(now), "images": files, "poses_and_fixes": extra});
+        std::fs::write(dir.join("snapshot.json"), serde_json::to_vec_pretty(&meta).unwrap()).map_err(|e| CommandError(e.to_string()))?;
+        Ok(json!({"dir": dir, "images": files.len()}))
+    }
+
+    /// Stops the recording when free space falls below the reserve (files finished, event).
+    pub fn check_disk(&self) {
+        if !self.is_recording() {
+            return;
+        }
+        let reserve = (self.config.recording.disk_reserve_gb * 1e9) as u64;
+        if let Some(free) = free_bytes(&self.data_root) {
+            if free < reserve {
+                let text = format!("{:.2} GB free on {}, below the reserve of {:.2} GB: stopping the recording", free as f64 / 1e9, self.data_root.display(), reserve as f64 / 1e9);
+                error!("{text}");
+                self.events.publish("disk-low", None, &text);
+                if let Err(e) = self.stop_recording("disk low") {
+                    error!("stopping on low disk: {e}");
+                }
+            }
+        }
+    }
+
+    /// All writer threads looped within `max_age`: the pipeline is alive (systemd watchdog).
+    pub fn pipeline_alive(&self, max_age: Duration) -> bool {
+        let now = HostTime::now().mono_ns;
+        self.devices.iter().all(|d| now.saturating_sub(d.writer_heartbeat.load(Ordering::Relaxed)) < max_age.as_nanos() as u64)
+    }
+
+    /// One line for systemd's STATUS=.
+    pub fn status_line(&self) -> String {
+        let rec = match self.active.lock().unwrap().as_ref() {
+            Some(a) => format!("recording {} ({:.0} s)", a.recording.manifest.session.id, a.started.elapsed().as_secs_f64()),
+            None => "idle".into(),
+        };
+        let now = HostTime::now().mono_ns;
+        let mut parts = vec![rec];
+        for d in &self.devices {
+            let streams = d.streams.lock().unwrap();
+            let rate: f64 = streams.values().map(|s| s.rate_hz(now)).sum();
+            let drops: u64 = streams.values().map(|s| s.source_drops).sum::<u64>() + d.queue_drops.load(Ordering::Relaxed);
+            let rtk = d.latest.lock().unwrap().fix.as_ref().map(|(_, f)| format!(" rtk {:?}", f.carrier).to_lowercase()).unwrap_or_default();
+            parts.push(format!("{} {:.0} Hz drops {}{}", d.name, rate, drops, rtk));
+        }
+        parts.join("; ")
+    }
+}
+
+/// Colour as RGB PNG, IR as grey PNG, depth as 16-bit PNG in millimetres (metric).
+fn write_png(path: &Path, img: &crate::sample::Image, depth_scale: f64) -> Result<(), String> {
+    let f = std::fs::File::create(path).map_err(|e| e.to_string())?;
+    let mut enc = png::Encoder::new(std::io::BufWriter::new(f), img.width, img.height);
+    let data: Vec<u8> = match img.format {
+        PixelFormat::Rgb8 => {
+            enc.set_color(png::ColorType::Rgb);
+            enc.set_depth(png::BitDepth::Eight);
+            img.data.to_vec()
+        }
+        PixelFormat::Y8 => {
+            enc.set_color(png::ColorType::Grayscale);
+            enc.set_depth(png::BitDepth::Eight);
+            img.data.to_vec()
+        }
+        PixelFormat::Z16 => {
+            enc.set_color(png::ColorType::Grayscale);
+            enc.set_depth(png::BitDepth::Sixteen);
+            // PNG is big-endian; convert device units to millimetres.
+            img.data
+                .chunks_exact(2)
+                .flat_map(|c| {
+                    let mm = (u16::from_le_bytes([c[0], c[1]]) as f64 * depth_scale * 1000.0).round().min(65535.0) as u16;
+                    mm.to_be_bytes()
+                })
+                .collect()
+        }
+    };
+    let mut w = enc.write_header().map_err(|e| e.to_string())?;
+    w.write_image_data(&data).map_err(|e| e.to_string())
+}

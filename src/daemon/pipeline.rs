@@ -1,0 +1,353 @@
+//! The producer-consumer pipeline: per device one producer thread (the device) and one writer
+//! thread (its MCAP files), joined by a bounded `crossbeam` queue. A full queue never blocks a
+//! producer: the sample is dropped and counted. Devices stream whether or not a recording
+//! runs; a recording only tells the writers to open files.
+
+use std::collections::{BTreeMap, VecDeque};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use crossbeam_channel::{bounded, select, Receiver, Sender, TrySendError};
+use serde_json::{json, Value};
+use tracing::{error, info, warn};
+
+use super::device::{DeviceDescription, DeviceError, Producer};
+use super::events::Events;
+use crate::sample::{CarrierSolution, GnssFix, HostTime, Image, Odometry, Payload, Sample};
+use crate::session::ros2::encode::StaticTransform;
+use crate::session::writer::{DeviceSummary, DeviceWriter, StreamDef, WriterError, WriterOptions};
+
+pub type Factory = Box<dyn Fn() -> Result<Box<dyn Producer>, DeviceError> + Send + Sync>;
+
+/// Live figures of one stream, kept whether or not a recording runs.
+#[derive(Debug, Default)]
+pub struct LiveStream {
+    pub messages: u64,
+    pub source_drops: u64,
+    pub last_seq: Option<u64>,
+    pub last_mono_ns: u64,
+    /// Receive times of the last two seconds, for the rate.
+    window: VecDeque<u64>,
+}
+
+impl LiveStream {
+    fn record(&mut self, seq: u64, mono_ns: u64) -> u64 {
+        let mut gap = 0;
+        if let Some(last) = self.last_seq {
+            if seq > last + 1 {
+                gap = seq - last - 1;
+            }
+        }
+        self.source_drops += gap;
+        self.last_seq = Some(seq);
+        self.messages += 1;
+        self.last_mono_ns = mono_ns;
+        self.window.push_back(mono_ns);
+        while self.window.front().is_some_and(|&t| t + 2_000_000_000 < mono_ns) {
+            self.window.pop_front();
+        }
+        gap
+    }
+
+    pub fn rate_hz(&self, now_mono: u64) -> f64 {
+        let recent = self.window.iter().filter(|&&t| t + 2_000_000_000 >= now_mono).count();
+        if now_mono.saturating_sub(self.last_mono_ns) > 2_000_000_000 || recent < 2 {
+            return 0.0;
+        }
+        let span = (self.window.back().unwrap() - self.window.front().unwrap()) as f64 * 1e-9;
+        if span > 0.0 {
+            (self.window.len() - 1) as f64 / span
+        } else {
+            0.0
+        }
+    }
+}
+
+/// The newest sample of each kind, for status and snapshots.
+#[derive(Debug, Default, Clone)]
+pub struct Latest {
+    pub images: BTreeMap<String, (i64, Image)>,
+    pub odometry: Option<(i64, Odometry)>,
+    pub fix: Option<(i64, GnssFix)>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum DeviceState {
+    Opening,
+    Streaming,
+    Lost(String),
+    Failed(String),
+    Ended,
+}
+
+impl DeviceState {
+    pub fn label(&self) -> String {
+        match self {
+            DeviceState::Opening => "opening".into(),
+            DeviceState::Streaming => "streaming".into(),
+            DeviceState::Lost(r) => format!("lost: {r}"),
+            DeviceState::Failed(r) => format!("failed: {r}"),
+            DeviceState::Ended => "ended".into(),
+        }
+    }
+}
+
+/// Commands from the session lifecycle to a writer thread.
+pub enum WriterCmd {
+    Open { dir: PathBuf, opts: WriterOptions, streams: Vec<StreamDef>, frames: Vec<StaticTransform>, reply: Sender<Result<(), String>> },
+    Split { reply: Sender<Result<Vec<String>, String>> },
+    Close { reply: Sender<Result<DeviceSummary, String>> },
+}
+
+/// Everything the daemon knows about one device.
+pub struct DeviceRuntime {
+    pub name: String,
+    pub kind: String,
+    pub desc: Mutex<Option<DeviceDescription>>,
+    pub state: Mutex<DeviceState>,
+    pub streams: Mutex<BTreeMap<String, LiveStream>>,
+    pub latest: Mutex<Latest>,
+    pub queue_drops: AtomicU64,
+    pub queue_max: AtomicUsize,
+    pub queue_capacity: usize,
+    /// Writer's lag behind the producer (receive to written), ns: last and maximum.
+    pub lag_last_ns: AtomicU64,
+    pub lag_max_ns: AtomicU64,
+    /// Written during the current recording.
+    pub written: AtomicU64,
+    /// Monotonic ns of the writer thread's last loop: the watchdog checks it.
+    pub writer_heartbeat: AtomicU64,
+    pub tx: Sender<Sample>,
+    pub cmd: Sender<WriterCmd>,
+}
+
+impl DeviceRuntime {
+    pub fn status(&self) -> Value {
+        let now = HostTime::now().mono_ns;
+        let streams = self.streams.lock().unwrap();
+        let list: Vec<Value> = streams
+            .iter()
+            .map(|(t, s)| {
+                json!({
+                    "topic": t,
+                    "messages": s.messages,
+                    "rate_hz": (s.rate_hz(now) * 100.0).round() / 100.0,
+                    "last_age_s": if s.last_mono_ns == 0 { Value::Null } else { json!(((now.saturating_sub(s.last_mono_ns)) as f64 * 1e-9 * 1000.0).round() / 1000.0) },
+                    "source_drops": s.source_drops,
+                })
+            })
+            .collect();
+        let source_drops: u64 = streams.values().map(|s| s.source_drops).sum();
+        let latest = self.latest.lock().unwrap();
+        let rtk = latest.fix.as_ref().map(|(_, f)| match f.carrier {
+            CarrierSolution::Fixed => "fixed",
+            CarrierSolution::Float => "float",
+            CarrierSolution::None => "none",
+        });
+        json!({
+            "name": self.name,
+            "kind": self.kind,
+            "state": self.state.lock().unwrap().label(),
+            "streams": list,
+            "source_drops": source_drops,
+            "queue_drops": self.queue_drops.load(Ordering::Relaxed),
+            "queue_max": self.queue_max.load(Ordering::Relaxed),
+            "queue_capacity": self.queue_capacity,
+            "writer_lag_max_ms": self.lag_max_ns.load(Ordering::Relaxed) as f64 * 1e-6,
+            "rtk": rtk,
+            "h_acc_m": latest.fix.as_ref().map(|(_, f)| f.h_acc_m),
+        })
+    }
+}
+
+/// Starts a device: its runtime, its producer thread and its writer thread.
+pub fn spawn_device(name: &str, kind: &str, factory: Factory, queue: usize, events: Arc<Events>) -> Arc<DeviceRuntime> {
+    let (tx, rx) = bounded::<Sample>(queue);
+    let (ctx, crx) = bounded::<WriterCmd>(4);
+    let rt = Arc::new(DeviceRuntime {
+        name: name.into(),
+        kind: kind.into(),
+        desc: Mutex::new(None),
+        state: Mutex::new(DeviceState::Opening),
+        streams: Mutex::new(BTreeMap::new()),
+        latest: Mutex::new(Latest::default()),
+        queue_drops: AtomicU64::new(0),
+        queue_max: AtomicUsize::new(0),
+        queue_capacity: queue,
+        lag_last_ns: AtomicU64::new(0),
+        lag_max_ns: AtomicU64::new(0),
+        written: AtomicU64::new(0),
+        writer_heartbeat: AtomicU64::new(HostTime::now().mono_ns),
+        tx,
+        cmd: ctx,
+    });
+    let w = rt.clone();
+    let ev = events.clone();
+    std::thread::Builder::new().name(format!("write-{name}")).spawn(move || writer_thread(w, rx, crx, ev)).expect("spawn writer");
+    let p = rt.clone();
+    std::thread::Builder::new().name(format!("dev-{name}")).spawn(move || producer_thread(p, factory, events)).expect("spawn producer");
+    rt
+}
+
+fn producer_thread(rt: Arc<DeviceRuntime>, factory: Factory, events: Arc<Events>) {
+    let mut backoff = Duration::from_millis(500);
+    let mut was_lost = false;
+    loop {
+        let mut producer = match factory() {
+            Ok(p) => p,
+            Err(e @ (DeviceError::NotBuiltIn { .. } | DeviceError::Failed { .. })) if !was_lost => {
+                error!("{e}");
+                *rt.state.lock().unwrap() = DeviceState::Failed(e.to_string());
+                events.publish("device-failed", Some(&rt.name), &e.to_string());
+                return;
+            }
+            Err(e) => {
+                *rt.state.lock().unwrap() = DeviceState::Lost(e.to_string());
+                std::thread::sleep(backoff);
+                backoff = (backoff * 2).min(Duration::from_secs(5));
+                continue;
+            }
+        };
+        *rt.desc.lock().unwrap() = Some(producer.describe());
+        *rt.state.lock().unwrap() = DeviceState::Streaming;
+        if was_lost {
+            info!(device = rt.name, "device back");
+            events.publish("device-back", Some(&rt.name), "reopened");
+        } else {
+            info!(device = rt.name, kind = rt.kind, "device open");
+        }
+        backoff = Duration::from_millis(500);
+        loop {
+            match producer.next() {
+                Ok(samples) => {
+                    for s in samples {
+                        accept(&rt, s, &events);
+                    }
+                }
+                Err(DeviceError::Silent { device, seconds }) => {
+                    warn!("{device}: no data for {seconds:.1} s");
+                }
+                Err(DeviceError::Ended { .. }) => {
+                    *rt.state.lock().unwrap() = DeviceState::Ended;
+                    return;
+                }
+                Err(e) => {
+                    warn!("{e}");
+                    *rt.state.lock().unwrap() = DeviceState::Lost(e.to_string());
+                    events.publish("device-lost", Some(&rt.name), &e.to_string());
+                    was_lost = true;
+                    break;
+                }
+            }
+        }
+    }
+}
+
+/// Live bookkeeping of one sample, then into the writer's queue (never blocking).
+fn accept(rt: &DeviceRuntime, s: Sample, events: &Events) {
+    let gap = rt.streams.lock().unwrap().entry(s.stream.to_string()).or_default().record(s.seq, s.host_time.mono_ns);
+    if gap > 0 {
+        events.publish_drops(&rt.name, s.stream.as_str(), gap, "source");
+    }
+    match &s.payload {
+        Payload::Image(img) => {
+            rt.latest.lock().unwrap().images.insert(s.stream.to_string(), (s.stamp_ns, img.clone()));
+        }
+        Payload::Odometry(o) => rt.latest.lock().unwrap().odometry = Some((s.stamp_ns, o.clone())),
+        Payload::Fix(f) => rt.latest.lock().unwrap().fix = Some((s.stamp_ns, f.clone())),
+        _ => {}
+    }
+    match rt.tx.try_send(s) {
+        Ok(()) => {
+            rt.queue_max.fetch_max(rt.tx.len(), Ordering::Relaxed);
+        }
+        Err(TrySendError::Full(s)) => {
+            let n = rt.queue_drops.fetch_add(1, Ordering::Relaxed) + 1;
+            if n == 1 || n.is_power_of_two() {
+                events.publish_drops(&rt.name, s.stream.as_str(), n, "queue");
+            }
+        }
+        Err(TrySendError::Disconnected(_)) => {}
+    }
+}
+
+fn writer_thread(rt: Arc<DeviceRuntime>, rx: Receiver<Sample>, cmd: Receiver<WriterCmd>, events: Arc<Events>) {
+    let mut writer: Option<DeviceWriter> = None;
+    let mut failed: Option<String> = None;
+    loop {
+        rt.writer_heartbeat.store(HostTime::now().mono_ns, Ordering::Relaxed);
+        select! {
+            recv(rx) -> s => {
+                let Ok(s) = s else { return };
+                if let Some(w) = writer.as_mut() {
+                    match w.write(&s) {
+                        Ok(()) => {
+                            rt.written.fetch_add(1, Ordering::Relaxed);
+                            let lag = HostTime::now().mono_ns.saturating_sub(s.host_time.mono_ns);
+                            rt.lag_last_ns.store(lag, Ordering::Relaxed);
+                            rt.lag_max_ns.fetch_max(lag, Ordering::Relaxed);
+                        }
+                        Err(e) => {
+                            // Keep what is on disk: finish the file (it has the data up to the
+                            // last flush) and stop writing this device, loudly.
+                            error!("{e}");
+                            let disk_full = matches!(e, WriterError::DiskFull { .. });
+                            events.publish(if disk_full { "disk-full" } else { "write-error" }, Some(&rt.name), &e.to_string());
+                            failed = Some(e.to_string());
+                            if let Some(w) = writer.take() {
+                                if let Err(e2) = w.finish() {
+                                    error!("{}: could not finish its file after the error: {e2}", rt.name);
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+            recv(cmd) -> c => {
+                let Ok(c) = c else { return };
+                match c {
+                    WriterCmd::Open { dir, opts, streams, frames, reply } => {
+                        failed = None;
+                        rt.lag_max_ns.store(0, Ordering::Relaxed);
+                        rt.written.store(0, Ordering::Relaxed);
+                        let r = DeviceWriter::create(&dir, &rt.name, opts, streams, frames);
+                        let _ = reply.send(match r {
+                            Ok(w) => { writer = Some(w); Ok(()) }
+                            Err(e) => Err(e.to_string()),
+                        });
+                    }
+                    WriterCmd::Split { reply } => {
+                        let r = match writer.as_mut() {
+                            Some(w) => w.split(HostTime::now().real_ns).map(|_| w.files().to_vec()).map_err(|e| e.to_string()),
+                            None => Err(failed.clone().unwrap_or_else(|| "not recording".into())),
+                        };
+                        let _ = reply.send(r);
+                    }
+                    WriterCmd::Close { reply } => {
+                        // Write what is queued, then finish the files.
+                        while let Ok(s) = rx.try_recv() {
+                            if let Some(w) = writer.as_mut() {
+                                if w.write(&s).is_ok() { rt.written.fetch_add(1, Ordering::Relaxed); }
+                            }
+                        }
+                        let r = match writer.take() {
+                            Some(w) => w.finish().map_err(|e| e.to_string()),
+                            None => Err(failed.take().unwrap_or_else(|| "not recording".into())),
+                        };
+                        let _ = reply.send(r);
+                    }
+                }
+            }
+            default(Duration::from_millis(200)) => {
+                if let Some(w) = writer.as_mut() {
+                    if let Err(e) = w.tick() {
+                        error!("{e}");
+                        events.publish("write-error", Some(&rt.name), &e.to_string());
+                    }
+                }
+            }
+        }
+    }
+}
