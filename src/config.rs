@@ -57,9 +57,10 @@ pub struct RecordingConfig {
     /// A recording does not start with less free space than this on the data root, and stops
     /// cleanly when the free space falls below it, GB (10^9 bytes).
     pub disk_reserve_gb: f64,
-    /// Samples a device may have waiting for its writer; beyond it samples are dropped and
-    /// counted, never blocking the device.
-    pub queue_depth: usize,
+    /// Seconds of a device's data that may wait for its writer (a slow disk, a long fsync);
+    /// beyond it new samples are dropped and counted, never blocking the device. Memory: about
+    /// this many seconds of each device's data rate.
+    pub queue_seconds: f64,
 }
 
 impl Default for RecordingConfig {
@@ -71,7 +72,7 @@ impl Default for RecordingConfig {
             fsync_interval_ms: w.fsync_interval_ms,
             split: w.split,
             disk_reserve_gb: 5.0,
-            queue_depth: 512,
+            queue_seconds: 2.0,
         }
     }
 }
@@ -135,6 +136,21 @@ pub enum DeviceKind {
 }
 
 impl DeviceKind {
+    /// Samples per second the kind produces at most (sizes the writer queue).
+    pub fn samples_per_second(self, profile: SimProfile) -> f64 {
+        // A D435 frame set is 8 samples (4 images and their camera_info).
+        let camera = |fps: f64| 8.0 * fps;
+        match self {
+            DeviceKind::D435 => camera(90.0),
+            DeviceKind::SimD435 => camera(match profile { SimProfile::Full => 30.0, SimProfile::Small => 15.0 }),
+            DeviceKind::T265 | DeviceKind::SimT265 => 200.0 + 2.0 * 30.0,
+            // MTData2 at 400 Hz plus high-rate outputs and raw reads.
+            DeviceKind::Mti300 | DeviceKind::SimMti300 => 2000.0,
+            DeviceKind::ZedF9p | DeviceKind::SimZedF9p => 100.0,
+            DeviceKind::SimGroundTruth => 100.0,
+        }
+    }
+
     pub fn as_str(self) -> &'static str {
         match self {
             DeviceKind::D435 => "d435",
@@ -229,8 +245,8 @@ impl BoxConfig {
                 self.recording.flush_interval_ms
             ));
         }
-        if self.recording.queue_depth < 8 {
-            return Err(format!("recording.queue_depth = {}: must be at least 8", self.recording.queue_depth));
+        if !(0.1..=60.0).contains(&self.recording.queue_seconds) {
+            return Err(format!("recording.queue_seconds = {}: must be within 0.1..=60", self.recording.queue_seconds));
         }
         if !(self.recording.disk_reserve_gb >= 0.0) {
             return Err(format!("recording.disk_reserve_gb = {}: must be zero or positive", self.recording.disk_reserve_gb));

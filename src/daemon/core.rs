@@ -29,6 +29,8 @@ pub struct CommandError(pub String);
 struct Active {
     recording: Recording,
     started: Instant,
+    /// Per device, source and queue drop counters when the recording started.
+    drops_at_start: Vec<(u64, u64)>,
 }
 
 pub struct Daemon {
@@ -82,12 +84,11 @@ impl Daemon {
             let now = HostTime::now();
             Arc::new(SimWorld::new(&config.sim, None, now))
         });
-        let queue = config.recording.queue_depth;
         let devices = config
             .devices
             .iter()
             .map(|d| {
-                // Cameras: a frame set is 8 samples; keep the queue in frames comparable.
+                let queue = ((d.kind.samples_per_second(config.sim.profile) * config.recording.queue_seconds).ceil() as usize).max(16);
                 spawn_device(&d.name, d.kind.as_str(), factory_for(d, world.clone()), queue, events.clone())
             })
             .collect();
@@ -190,7 +191,8 @@ impl Daemon {
         let id = rec.manifest.session.id.clone();
         let dir = rec.dir.clone();
         self.events.journal.lock().unwrap().clear();
-        *active = Some(Active { recording: rec, started: Instant::now() });
+        let drops_at_start = self.devices.iter().map(|d| (d.source_drops(), d.queue_drops.load(Ordering::Relaxed))).collect();
+        *active = Some(Active { recording: rec, started: Instant::now(), drops_at_start });
         drop(active);
         info!(session = id, "recording started");
         self.events.publish("recording-started", None, &id);
@@ -206,7 +208,7 @@ impl Daemon {
         };
         let mut all_ok = true;
         let mut failures = Vec::new();
-        for d in &self.devices {
+        for (i, d) in self.devices.iter().enumerate() {
             if !a.recording.manifest.devices.contains_key(&d.name) {
                 continue;
             }
@@ -223,8 +225,12 @@ impl Daemon {
                     failures.push(format!("{}: writer did not finish in 30 s", d.name));
                 }
             }
+            // Drops during this recording: sequence gaps the device itself showed, and samples
+            // the queue refused (the file's own sequence gaps are the sum of both).
             if let Some(dev) = a.recording.manifest.devices.get_mut(&d.name) {
-                dev.drops_queue = d.queue_drops.load(Ordering::Relaxed);
+                let (s0, q0) = a.drops_at_start[i];
+                dev.drops_source = d.source_drops() - s0;
+                dev.drops_queue = d.queue_drops.load(Ordering::Relaxed) - q0;
             }
         }
         for (t, kind, dev, text) in self.events.journal.lock().unwrap().drain(..) {

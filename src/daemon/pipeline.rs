@@ -124,6 +124,11 @@ pub struct DeviceRuntime {
 }
 
 impl DeviceRuntime {
+    /// Sequence gaps seen at the source since the device opened, over all its streams.
+    pub fn source_drops(&self) -> u64 {
+        self.streams.lock().unwrap().values().map(|s| s.source_drops).sum()
+    }
+
     pub fn status(&self) -> Value {
         let now = HostTime::now().mono_ns;
         let streams = self.streams.lock().unwrap();

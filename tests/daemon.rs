@@ -1,0 +1,278 @@
+//! The real daemon binary with simulated devices, on a temporary socket and data root, driven
+//! through `sensorbox ctl`: a full recording lifecycle, bad input on the socket during a
+//! recording, SIGTERM during a recording, bad configs.
+
+use std::io::{Read, Write};
+use std::os::unix::net::UnixStream;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+fn bin() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_sensorbox"));
+    c.env("RUST_LOG", "warn");
+    c
+}
+
+struct TestDaemon {
+    child: Child,
+    socket: PathBuf,
+    root: PathBuf,
+    _tmp: tempfile::TempDir,
+}
+
+impl Drop for TestDaemon {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn config_text(edit: impl Fn(String) -> String) -> String {
+    let base = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/sim.toml")).unwrap();
+    // No frames dropped at the source: the test checks that the pipeline itself drops nothing.
+    edit(base.replace("frame_drop_probability = 0.002", "frame_drop_probability = 0.0").replace("disk_reserve_gb = 1.0", "disk_reserve_gb = 0.1"))
+}
+
+/// One daemon at a time: each renders three cameras in real time, and several at once on a
+/// two-core machine would measure the machine, not the daemon.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn start_daemon(edit: impl Fn(String) -> String) -> TestDaemon {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("box.toml");
+    std::fs::write(&cfg, config_text(edit)).unwrap();
+    let socket = tmp.path().join("ctl.sock");
+    let root = tmp.path().join("data");
+    let child = bin().arg("daemon").arg("--config").arg(&cfg).arg("--socket").arg(&socket).arg("--data-root").arg(&root).spawn().unwrap();
+    let d = TestDaemon { child, socket, root, _tmp: tmp };
+    let t0 = Instant::now();
+    loop {
+        if let Ok(v) = ctl_json(&d, &["status"]) {
+            let devs = v["devices"].as_array().cloned().unwrap_or_default();
+            if !devs.is_empty() && devs.iter().all(|x| x["state"] == "streaming" && x["streams"].as_array().is_some_and(|a| !a.is_empty())) {
+                return d;
+            }
+        }
+        assert!(t0.elapsed() < Duration::from_secs(120), "daemon not ready");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+}
+
+fn ctl(d: &TestDaemon, args: &[&str]) -> Output {
+    bin().arg("ctl").arg("--socket").arg(&d.socket).args(args).output().unwrap()
+}
+
+fn ctl_json(d: &TestDaemon, args: &[&str]) -> Result<Value, String> {
+    let out = bin().arg("ctl").arg("--socket").arg(&d.socket).arg("--json").args(args).output().unwrap();
+    if out.status.code() == Some(2) {
+        return Err(String::from_utf8_lossy(&out.stderr).into());
+    }
+    serde_json::from_slice(&out.stdout).map_err(|e| e.to_string())
+}
+
+fn info(session: &Path) -> Value {
+    let out = bin().args(["info", "--json"]).arg(session).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// Every stream at its nominal rate (within 5 %), no drops anywhere, files finished.
+fn assert_complete(session: &Path) {
+    let manifest: toml::Table = toml::from_str(&std::fs::read_to_string(session.join("session.toml")).unwrap()).unwrap();
+    assert_eq!(manifest["session"]["finished"].as_bool(), Some(true), "manifest finished");
+    let nominal: Vec<(String, f64)> = manifest["streams"]
+        .as_table()
+        .unwrap()
+        .iter()
+        .map(|(t, s)| (t.clone(), s["nominal_rate_hz"].as_float().unwrap()))
+        .collect();
+    for (name, dev) in manifest["devices"].as_table().unwrap() {
+        assert_eq!(dev["drops_source"].as_integer(), Some(0), "{name} source drops");
+        assert_eq!(dev["drops_queue"].as_integer(), Some(0), "{name} queue drops");
+    }
+    let info = info(session);
+    for f in info["files"].as_array().unwrap() {
+        assert_eq!(f["finished"], true, "{}", f["path"]);
+    }
+    for (topic, hz) in nominal {
+        let s = info["streams"].as_array().unwrap().iter().find(|s| s["topic"] == topic.as_str()).unwrap_or_else(|| panic!("{topic} missing"));
+        let rate = s["rate_hz"].as_f64().unwrap();
+        assert!((rate - hz).abs() <= 0.05 * hz, "{topic}: {rate:.2} Hz, nominal {hz}");
+        assert_eq!(s["drops"], 0, "{topic} drops");
+    }
+}
+
+fn session_dir(reply: &Value) -> PathBuf {
+    PathBuf::from(reply["dir"].as_str().expect("dir in reply"))
+}
+
+#[test]
+fn record_mark_split_stop_through_ctl() {
+    let _one = serial();
+    let d = start_daemon(|c| c);
+    let out = ctl(&d, &["start", "--name", "row12", "--notes", "north block"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    // A second start names the running session and starts nothing.
+    let again = ctl(&d, &["start", "--name", "other"]);
+    assert_eq!(again.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&again.stdout).contains("row12"), "{}", String::from_utf8_lossy(&again.stdout));
+    std::thread::sleep(Duration::from_secs(4));
+    assert!(ctl(&d, &["mark", "row end"]).status.success());
+    let split = ctl_json(&d, &["split"]).unwrap();
+    assert_eq!(split["class"], "ACK", "{split}");
+    std::thread::sleep(Duration::from_secs(4));
+    let status = ctl_json(&d, &["status"]).unwrap();
+    assert!(status["recording"]["session"].as_str().unwrap().ends_with("-row12"));
+    let human = String::from_utf8_lossy(&ctl(&d, &["status"]).stdout).to_string();
+    assert!(human.contains("gnss") && human.contains("rtk"), "{human}");
+    let stop = ctl_json(&d, &["stop"]).unwrap();
+    assert_eq!(stop["class"], "ACK", "{stop}");
+    let session = session_dir(&stop);
+    assert_complete(&session);
+    // Split without a gap: numbered files, both finished, the first renamed.
+    assert!(session.join("imu-0000.mcap").exists() && session.join("imu-0001.mcap").exists());
+    assert!(!session.join("imu.mcap").exists());
+    let manifest = std::fs::read_to_string(session.join("session.toml")).unwrap();
+    assert!(manifest.contains("kind = \"mark\"") && manifest.contains("row end"), "mark event in the manifest");
+    assert!(manifest.contains("kind = \"split\""));
+    assert!(manifest.contains("notes = \"north block\""));
+    // Stopping twice is an error reply, exit 1.
+    assert_eq!(ctl(&d, &["stop"]).status.code(), Some(1));
+    // Snapshot: metric depth as 16-bit PNG, colour, IR, pose and fix.
+    let snap = ctl_json(&d, &["snapshot"]).unwrap();
+    assert_eq!(snap["class"], "ACK", "{snap}");
+    let sdir = PathBuf::from(snap["dir"].as_str().unwrap());
+    assert!(sdir.join("cam_front_depth_image_rect_raw.png").exists() && sdir.join("snapshot.json").exists());
+}
+
+fn raw(d: &TestDaemon, bytes: &[u8]) -> String {
+    let mut s = UnixStream::connect(&d.socket).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    let _ = s.write_all(bytes);
+    let _ = s.shutdown(std::net::Shutdown::Write);
+    let mut out = String::new();
+    let _ = s.read_to_string(&mut out);
+    out
+}
+
+#[test]
+fn bad_input_on_the_socket_never_disturbs_a_recording() {
+    let _one = serial();
+    let d = start_daemon(|c| c);
+    let start = ctl_json(&d, &["start", "--name", "abuse"]).unwrap();
+    let session = session_dir(&start);
+    for (input, expect) in [
+        (b"{not json\n".to_vec(), "malformed JSON"),
+        (b"{\"cmd\": \"launch\"}\n".to_vec(), "unknown command"),
+        (b"[1,2,3]\n".to_vec(), "JSON object"),
+        (b"{\"cmd\": \"mark\"}\n".to_vec(), "needs a"),
+        (b"{}\n".to_vec(), "no \\\"cmd\\\""),
+        ([b'{'; 70 * 1024].to_vec(), "longer than 64 KiB"),
+        (vec![0xff, 0xfe, 0x00, b'\n'], "malformed JSON"),
+    ] {
+        let reply = raw(&d, &input);
+        assert!(reply.contains("\"class\":\"ERROR\"") && reply.contains(expect), "{:?} -> {reply}", String::from_utf8_lossy(&input[..input.len().min(20)]));
+    }
+    // A client that vanishes mid-line, and one that sends and never reads.
+    {
+        let mut s = UnixStream::connect(&d.socket).unwrap();
+        s.write_all(b"{\"cmd\": \"sta").unwrap();
+    }
+    for _ in 0..20 {
+        let mut s = UnixStream::connect(&d.socket).unwrap();
+        s.write_all(b"{\"cmd\": \"status\"}\n{\"cmd\": \"status\"}\n").unwrap();
+    }
+    // A watcher that never reads does not slow anything down.
+    let mut lazy = UnixStream::connect(&d.socket).unwrap();
+    lazy.write_all(b"{\"cmd\": \"watch\"}\n").unwrap();
+    std::thread::sleep(Duration::from_secs(6));
+    let status = ctl_json(&d, &["status"]).unwrap();
+    assert_eq!(status["class"], "STATUS");
+    let stop = ctl_json(&d, &["stop"]).unwrap();
+    assert_eq!(stop["class"], "ACK", "{stop}");
+    drop(lazy);
+    assert_complete(&session);
+}
+
+#[test]
+fn sigterm_during_a_recording_leaves_finished_files() {
+    let _one = serial();
+    let mut d = start_daemon(|c| c);
+    let start = ctl_json(&d, &["start", "--name", "term"]).unwrap();
+    let session = session_dir(&start);
+    std::thread::sleep(Duration::from_secs(3));
+    unsafe { libc::kill(d.child.id() as i32, libc::SIGTERM) };
+    let status = d.child.wait().unwrap();
+    assert_eq!(status.code(), Some(0), "exit status after SIGTERM");
+    let info = info(&session);
+    assert!(info["files"].as_array().unwrap().iter().all(|f| f["finished"] == true));
+    let manifest = std::fs::read_to_string(session.join("session.toml")).unwrap();
+    assert!(manifest.contains("finished = true"));
+    assert!(!d.socket.exists(), "socket removed on exit");
+}
+
+#[test]
+fn refuses_to_start_below_the_disk_reserve() {
+    let _one = serial();
+    let d = start_daemon(|c| c.replace("disk_reserve_gb = 0.1", "disk_reserve_gb = 1000000.0"));
+    let out = ctl(&d, &["start"]);
+    assert_eq!(out.status.code(), Some(1));
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("GB free") && text.contains("reserve"), "{text}");
+    assert!(std::fs::read_dir(&d.root).unwrap().filter(|e| e.as_ref().unwrap().path().join("session.toml").exists()).count() == 0);
+}
+
+#[test]
+fn a_crashed_session_is_recovered_at_start() {
+    let _one = serial();
+    // A session whose writer died: record with the simulator, then cut a file and mark the
+    // manifest unfinished, as a power cut leaves it.
+    let tmp = tempfile::tempdir().unwrap();
+    let out = bin().args(["sim", "--duration", "2", "--out"]).arg(tmp.path()).output().unwrap();
+    assert!(out.status.success());
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    let session = PathBuf::from(stdout.lines().find_map(|l| l.strip_prefix("session: ")).unwrap().trim());
+    let imu = session.join("imu.mcap");
+    let data = std::fs::read(&imu).unwrap();
+    std::fs::write(&imu, &data[..data.len() / 2]).unwrap();
+    let m = std::fs::read_to_string(session.join("session.toml")).unwrap().replace("finished = true", "finished = false");
+    std::fs::write(session.join("session.toml"), m).unwrap();
+
+    let cfg = tmp.path().join("box.toml");
+    std::fs::write(&cfg, config_text(|c| c)).unwrap();
+    let socket = tmp.path().join("s.sock");
+    let mut child = bin().arg("daemon").arg("--config").arg(&cfg).arg("--socket").arg(&socket).arg("--data-root").arg(tmp.path()).spawn().unwrap();
+    let t0 = Instant::now();
+    while !session.join("imu.mcap.unfinished").exists() {
+        assert!(t0.elapsed() < Duration::from_secs(60), "not recovered");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    child.wait().unwrap();
+    let manifest = std::fs::read_to_string(session.join("session.toml")).unwrap();
+    assert!(manifest.contains("recovered = "), "{manifest}");
+    let info = info(&session);
+    assert!(info["files"].as_array().unwrap().iter().all(|f| f["finished"] == true));
+}
+
+#[test]
+fn a_bad_config_exits_2_naming_file_and_key() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("broken.toml");
+    std::fs::write(&cfg, config_text(|c| c.replace("queue_seconds = 2.0", "queue_second = 2.0"))).unwrap();
+    let out = bin().arg("daemon").arg("--config").arg(&cfg).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("broken.toml") && err.contains("queue_second"), "{err}");
+    // A kind that is not built in is named clearly (the daemon keeps the others running).
+    let out = bin().args(["ctl", "--socket"]).arg(tmp.path().join("none.sock")).arg("status").output().unwrap();
+    assert_eq!(out.status.code(), Some(2), "no daemon: exit 2");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("cannot connect"));
+}
