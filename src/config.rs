@@ -286,3 +286,16 @@ mod tests {
         assert!(e.contains("used twice"), "{e}");
     }
 }
+
+#[cfg(test)]
+mod real_box_tests {
+    use super::*;
+
+    #[test]
+    fn the_documented_real_box_config_parses() {
+        let c = BoxConfig::load(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/config/sensorbox.toml"))).unwrap();
+        assert_eq!(c.devices.len(), 6);
+        assert_eq!(c.devices.iter().filter(|d| d.kind == DeviceKind::D435).count(), 3);
+        assert_eq!(c.recording.split.max_seconds, Some(120.0));
+    }
+}

@@ -105,9 +105,14 @@ impl Daemon {
         Ok(daemon)
     }
 
-    /// True once every device has left the `opening` state.
+    /// True once every device has produced its first sample, or failed.
     pub fn devices_settled(&self) -> bool {
-        self.devices.iter().all(|d| *d.state.lock().unwrap() != super::pipeline::DeviceState::Opening)
+        use super::pipeline::DeviceState;
+        self.devices.iter().all(|d| match &*d.state.lock().unwrap() {
+            DeviceState::Opening | DeviceState::Lost(_) => false,
+            DeviceState::Streaming => d.streams.lock().unwrap().values().any(|s| s.messages > 0),
+            DeviceState::Failed(_) | DeviceState::Ended => true,
+        })
     }
 
     fn recover_unfinished(&self) {
