@@ -91,7 +91,7 @@ fn render_status(v: &Value) -> String {
     out.push_str(&format!("{:<14} {:<12} {:>9} {:>9} {:>8} {:>8}  {}\n", "device", "state", "rate Hz", "age s", "drops", "queue", "rtk"));
     for d in v["devices"].as_array().into_iter().flatten() {
         let streams = d["streams"].as_array().cloned().unwrap_or_default();
-        let rate: f64 = streams.iter().filter_map(|s| s["rate_hz"].as_f64()).sum();
+        let rate: f64 = streams.iter().filter_map(|s| s["rate_hz"].as_f64()).sum::<f64>() + 0.0;
         let age = streams.iter().filter_map(|s| s["last_age_s"].as_f64()).fold(f64::NAN, f64::min);
         let drops = d["source_drops"].as_u64().unwrap_or(0) + d["queue_drops"].as_u64().unwrap_or(0);
         let state = d["state"].as_str().unwrap_or("?");
