@@ -316,6 +316,7 @@ fn writer_thread(rt: Arc<DeviceRuntime>, rx: Receiver<Sample>, cmd: Receiver<Wri
                     WriterCmd::Open { dir, opts, streams, frames, reply } => {
                         failed = None;
                         rt.lag_max_ns.store(0, Ordering::Relaxed);
+                        rt.queue_max.store(rx.len(), Ordering::Relaxed);
                         rt.written.store(0, Ordering::Relaxed);
                         let r = DeviceWriter::create(&dir, &rt.name, opts, streams, frames);
                         let _ = reply.send(match r {

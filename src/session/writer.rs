@@ -52,7 +52,8 @@ pub struct WriterOptions {
     /// A chunk is closed at least this often, in wall time and in log time, so a killed writer
     /// loses at most this much of a slow stream.
     pub flush_interval_ms: u64,
-    /// `fdatasync` at least this often, so a power cut loses at most about this much.
+    /// `fdatasync` at least this often (on a thread of its own, so a slow disk never stalls the
+    /// writer), so a power cut loses at most about this much plus the disk's sync latency.
     pub fsync_interval_ms: u64,
     pub split: SplitPolicy,
 }
@@ -109,11 +110,63 @@ pub struct StreamStats {
     pub last_log_ns: Option<u64>,
 }
 
+/// `fdatasync` on its own thread: on a busy disk one call can take seconds, and the writer
+/// thread must never wait for it (its queue would overflow and samples would be dropped).
+/// Requests coalesce: while a sync runs, further requests are no-ops, because the running or
+/// next sync covers their data too.
+struct Syncer {
+    request: Option<crossbeam_channel::Sender<()>>,
+    error: std::sync::Arc<std::sync::Mutex<Option<std::io::Error>>>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Syncer {
+    fn spawn(file: File, name: &str) -> std::io::Result<Syncer> {
+        let (tx, rx) = crossbeam_channel::bounded::<()>(1);
+        let error = std::sync::Arc::new(std::sync::Mutex::new(None));
+        let err = error.clone();
+        let thread = std::thread::Builder::new().name(format!("fsync-{name}")).spawn(move || {
+            while rx.recv().is_ok() {
+                if let Err(e) = file.sync_data() {
+                    *err.lock().unwrap() = Some(e);
+                }
+            }
+        })?;
+        Ok(Syncer { request: Some(tx), error, thread: Some(thread) })
+    }
+
+    fn request(&self) {
+        if let Some(tx) = &self.request {
+            let _ = tx.try_send(());
+        }
+    }
+
+    fn take_error(&self) -> Option<std::io::Error> {
+        self.error.lock().unwrap().take()
+    }
+
+    /// Waits for a sync in progress and stops the thread.
+    fn stop(&mut self) {
+        self.request = None;
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for Syncer {
+    fn drop(&mut self) {
+        self.stop();
+    }
+}
+
 struct OpenFile {
     path: PathBuf,
     writer: mcap::Writer<BufWriter<File>>,
-    /// A second handle on the file for `fdatasync`: the crate offers no access to its writer.
+    /// A second handle on the file for the final `fsync`: the crate offers no access to its
+    /// writer.
     sync_handle: File,
+    syncer: Syncer,
     channel_ids: Vec<u16>,
     first_log_ns: Option<u64>,
     bytes: u64,
@@ -197,6 +250,7 @@ impl DeviceWriter {
         let path = self.dir.join(name);
         let file = File::create_new(&path).map_err(|e| self.io_err(&path, e))?;
         let sync_handle = file.try_clone().map_err(|e| self.io_err(&path, e))?;
+        let syncer = file.try_clone().and_then(|f| Syncer::spawn(f, &self.device)).map_err(|e| self.io_err(&path, e))?;
         let compression = match self.opts.compression {
             Compression::None => None,
             Compression::Zstd => Some(mcap::Compression::Zstd),
@@ -217,7 +271,7 @@ impl DeviceWriter {
         let writer = options
             .create(BufWriter::with_capacity(1 << 20, file))
             .map_err(|e| self.mcap_err(&path, e))?;
-        self.file = Some(OpenFile { path, writer, sync_handle, channel_ids: Vec::new(), first_log_ns: log_ns, bytes: 0 });
+        self.file = Some(OpenFile { path, writer, sync_handle, syncer, channel_ids: Vec::new(), first_log_ns: log_ns, bytes: 0 });
         self.files.push(name.to_string());
         for i in 0..self.streams.len() {
             self.add_channel(i)?;
@@ -364,12 +418,13 @@ impl DeviceWriter {
         }
         self.unflushed = false;
         self.last_flush_wall = Instant::now();
+        let f = self.file.as_mut().expect("file open");
+        if let Some(e) = f.syncer.take_error() {
+            let path = f.path.clone();
+            return Err(self.io_err(&path, e));
+        }
         if self.last_sync_wall.elapsed() >= Duration::from_millis(self.opts.fsync_interval_ms) {
-            let f = self.file.as_mut().expect("file open");
-            if let Err(e) = f.sync_handle.sync_data() {
-                let path = f.path.clone();
-                return Err(self.io_err(&path, e));
-            }
+            f.syncer.request();
             self.last_sync_wall = Instant::now();
         }
         Ok(())
@@ -412,6 +467,7 @@ impl DeviceWriter {
             let path = f.path.clone();
             // Dropping the writer after finish() writes nothing more; sync what it wrote.
             drop(f.writer);
+            f.syncer.stop();
             f.sync_handle.sync_all().map_err(|e| self.io_err(&path, e))?;
         }
         Ok(())
