@@ -13,3 +13,5 @@ pub mod geodesy;
 pub mod timesync;
 pub mod config;
 pub mod daemon;
+pub mod devices;
+pub mod decode;

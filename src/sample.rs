@@ -102,6 +102,39 @@ pub enum Payload {
     CameraInfo(Arc<Intrinsics>),
     /// Bytes exactly as read from a serial device, for decoding again later.
     Raw(Arc<[u8]>),
+    /// A velocity with covariance (`geometry_msgs/TwistWithCovarianceStamped`), e.g. GNSS velocity.
+    Twist(TwistWithCovariance),
+    /// A component's status (`diagnostic_msgs/DiagnosticStatus`), e.g. the RTK state per epoch.
+    Diagnostic(Arc<DiagnosticStatus>),
+}
+
+/// Linear and angular velocity with a row-major 6x6 covariance over (x, y, z, rot x, rot y,
+/// rot z), in the sample's `frame_id`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TwistWithCovariance {
+    /// m/s
+    pub linear: Vec3,
+    /// rad/s
+    pub angular: Vec3,
+    pub cov: [f64; 36],
+}
+
+/// Level values of `diagnostic_msgs/DiagnosticStatus`.
+pub mod diagnostic_level {
+    pub const OK: u8 = 0;
+    pub const WARN: u8 = 1;
+    pub const ERROR: u8 = 2;
+    pub const STALE: u8 = 3;
+}
+
+/// `diagnostic_msgs/DiagnosticStatus`: a level, a name, a message and key/value pairs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DiagnosticStatus {
+    pub level: u8,
+    pub name: String,
+    pub message: String,
+    pub hardware_id: String,
+    pub values: Vec<(String, String)>,
 }
 
 /// Pixel layouts the cameras produce; names are the ROS `sensor_msgs/Image` encodings.

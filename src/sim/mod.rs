@@ -7,5 +7,6 @@ pub mod rng;
 pub mod run;
 pub mod scene;
 pub mod sensors;
+pub mod serial;
 pub mod trajectory;
 pub mod world;

@@ -18,6 +18,7 @@ use super::layout::VineyardLayout;
 use super::rng::Rng;
 use super::scene::Vineyard;
 use super::sensors::{self, DeviceClock, SimMeasurement};
+use super::serial;
 use super::trajectory::{Trajectory, TrajectoryParams};
 use crate::config::{BoxConfig, DeviceConfig, DeviceKind, SimProfile};
 use crate::geom::{Pose, Quat};
@@ -48,6 +49,8 @@ pub enum SimError {
     RealDevice(String, &'static str),
     #[error("duration {0} s: must be positive")]
     Duration(f64),
+    #[error("simulated serial device: {0}")]
+    Device(#[from] crate::daemon::device::DeviceError),
 }
 
 /// A batch of samples that reach the host together (a camera's frameset, one IMU packet).
@@ -206,15 +209,21 @@ fn plan_device(d: &DeviceConfig, profile: &D435Profile) -> Result<DevicePlan, Si
             streams.push(stream(&format!("/{name}/odom/sample"), "nav_msgs/msg/Odometry", Qos::Reliable, name, &format!("{name}_odom_frame"), T265_RATE, TimeDomain::Device));
             base_info(d, "Intel RealSense T265")
         }
+        // The serial devices run their real producers against emulators (`sim::serial`); the
+        // manifest entry is replaced by the producer's own once it is open.
         DeviceKind::SimMti300 => {
             streams.push(stream("/imu/data", "sensor_msgs/msg/Imu", Qos::Reliable, name, &link, IMU_RATE, TimeDomain::Device));
             streams.push(stream("/imu/mag", "sensor_msgs/msg/MagneticField", Qos::Reliable, name, &link, MAG_RATE, TimeDomain::Device));
+            streams.push(stream("/imu/raw", crate::session::ros2::encode::RAW_BYTES_TYPE, Qos::Reliable, name, &link, 0.0, TimeDomain::Host));
             let mut info = base_info(d, "Xsens MTi-300-2A8G4");
             info.details.insert("baud".into(), d.baud.unwrap_or(460_800).to_string());
             info
         }
         DeviceKind::SimZedF9p => {
             streams.push(stream("/gnss/fix", "sensor_msgs/msg/NavSatFix", Qos::Reliable, name, &link, GNSS_RATE, TimeDomain::Gnss));
+            streams.push(stream("/gnss/vel", "geometry_msgs/msg/TwistWithCovarianceStamped", Qos::Reliable, name, &link, GNSS_RATE, TimeDomain::Gnss));
+            streams.push(stream("/gnss/rtk", "diagnostic_msgs/msg/DiagnosticStatus", Qos::Reliable, name, &link, GNSS_RATE, TimeDomain::Gnss));
+            streams.push(stream("/gnss/raw", crate::session::ros2::encode::RAW_BYTES_TYPE, Qos::Reliable, name, &link, 0.0, TimeDomain::Host));
             base_info(d, "u-blox ZED-F9P")
         }
         DeviceKind::SimGroundTruth => {
@@ -244,15 +253,20 @@ fn measurement_source(ms: Vec<SimMeasurement>, topic: &str, frame: &str, clock: 
     }))
 }
 
-/// Merges two sources by host time (the IMU's data and magnetometer share one port).
-fn merge(a: Source, b: Source) -> Source {
-    let mut a = a.peekable();
-    let mut b = b.peekable();
-    Box::new(std::iter::from_fn(move || match (a.peek(), b.peek()) {
-        (Some(x), Some(y)) => if x.host.real_ns <= y.host.real_ns { a.next() } else { b.next() },
-        (Some(_), None) => a.next(),
-        (None, Some(_)) => b.next(),
-        (None, None) => None,
+/// An emulator-backed serial device (`sim::serial`) as a source. A device error ends the
+/// source with an error in the log (the run goes on with the other devices).
+fn serial_source(
+    d: &DeviceConfig,
+    mut next: impl FnMut() -> Result<Option<(HostTime, Vec<Sample>)>, crate::daemon::device::DeviceError> + Send + 'static,
+) -> Source {
+    let name = d.name.clone();
+    Box::new(std::iter::from_fn(move || match next() {
+        Ok(Some((host, samples))) => Some(Arrival { host, samples }),
+        Ok(None) => None,
+        Err(e) => {
+            tracing::error!(device = %name, error = %e, "simulated serial device stopped");
+            None
+        }
     }))
 }
 
@@ -400,7 +414,6 @@ pub fn run(opts: &SimOptions) -> Result<SimOutcome, SimError> {
         writers.push(DeviceWriter::create(&recording.dir, &plan.name, opts_w, defs, plan.frames.clone())?);
         let mount = d.mount.pose();
         let mut rng = root.fork(&d.name);
-        let link = format!("{}_link", d.name);
         let source: Source = match d.kind {
             DeviceKind::SimD435 => camera_source(&d.name, profile, mount, scene.clone(), traj.clone(), clock, sim.frame_drop_probability, rng),
             DeviceKind::SimT265 => {
@@ -409,12 +422,18 @@ pub fn run(opts: &SimOptions) -> Result<SimOutcome, SimError> {
             }
             DeviceKind::SimMti300 => {
                 let out = sensors::simulate_imu(&traj, &layout, &mount, IMU_RATE, MAG_RATE, &sensors::ImuErrors::default(), &mut rng);
-                merge(measurement_source(out.imu, "/imu/data", &link, clock), measurement_source(out.mag, "/imu/mag", &link, clock))
+                let mut imu = serial::OfflineImu::new(d, out, start)?;
+                let info = imu.describe().info;
+                recording.manifest.devices.insert(plan.name.clone(), info);
+                serial_source(d, move || imu.next_arrival())
             }
             DeviceKind::SimZedF9p => {
                 let errors = sensors::GnssErrors { baseline_km: sim.rtk_baseline_km, ..Default::default() };
                 let ms = sensors::simulate_gnss(&traj, &layout, &mount, start.real_ns as i64, GNSS_RATE, &errors, &schedule, &mut rng);
-                measurement_source(ms, "/gnss/fix", &link, clock)
+                let mut gnss = serial::OfflineGnss::new(d, ms, start)?;
+                let info = gnss.describe().info;
+                recording.manifest.devices.insert(plan.name.clone(), info);
+                serial_source(d, move || gnss.next_arrival())
             }
             DeviceKind::SimGroundTruth => measurement_source(sensors::simulate_ground_truth(&traj, TRUTH_RATE), "/ground_truth/odom", "w", clock),
             other => return Err(SimError::RealDevice(d.name.clone(), other.as_str())),

@@ -163,6 +163,54 @@ pub fn uint8_multi_array(data: &[u8]) -> Result<&[u8], CdrError> {
     r.bytes()
 }
 
+/// A `geometry_msgs/TwistWithCovarianceStamped`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TwistWithCovarianceMsg {
+    pub stamp_ns: i64,
+    pub frame_id: String,
+    pub linear: Vec3,
+    pub angular: Vec3,
+    pub cov: [f64; 36],
+}
+
+pub fn twist_with_covariance(data: &[u8]) -> Result<TwistWithCovarianceMsg, CdrError> {
+    let mut r = CdrReader::new(data)?;
+    let h = header(&mut r)?;
+    let (stamp_ns, frame_id) = (h.stamp_ns, h.frame_id.to_string());
+    let linear = vec3(&mut r)?;
+    let angular = vec3(&mut r)?;
+    let mut cov = [0.0; 36];
+    for c in cov.iter_mut() {
+        *c = r.f64()?;
+    }
+    Ok(TwistWithCovarianceMsg { stamp_ns, frame_id, linear, angular, cov })
+}
+
+/// A `diagnostic_msgs/DiagnosticStatus`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DiagnosticStatusMsg {
+    pub level: u8,
+    pub name: String,
+    pub message: String,
+    pub hardware_id: String,
+    pub values: Vec<(String, String)>,
+}
+
+pub fn diagnostic_status(data: &[u8]) -> Result<DiagnosticStatusMsg, CdrError> {
+    let mut r = CdrReader::new(data)?;
+    let level = r.u8()?;
+    let name = r.string()?.to_string();
+    let message = r.string()?.to_string();
+    let hardware_id = r.string()?.to_string();
+    let n = r.u32()?;
+    let mut values = Vec::new();
+    for _ in 0..n {
+        let k = r.string()?.to_string();
+        values.push((k, r.string()?.to_string()));
+    }
+    Ok(DiagnosticStatusMsg { level, name, message, hardware_id, values })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -211,6 +259,27 @@ mod tests {
         assert_eq!(d.child_frame_id, "t265_pose_frame");
         assert_eq!(d.orientation, o.orientation);
         assert_eq!(d.twist_cov, o.twist_cov);
+    }
+
+    #[test]
+    fn twist_and_diagnostic_round_trip() {
+        let t = TwistWithCovariance { linear: Vec3::new(0.5, -0.25, 0.01), angular: Vec3::ZERO, cov: cov6_diag([0.05, 0.05, 0.1, -1.0, -1.0, -1.0]) };
+        let b = encode::encode_payload(Vec::new(), 9, "gnss_link", &Payload::Twist(t.clone()));
+        let d = twist_with_covariance(&b).unwrap();
+        assert_eq!((d.stamp_ns, d.frame_id.as_str(), d.linear, d.cov), (9, "gnss_link", t.linear, t.cov));
+        let s = DiagnosticStatus {
+            level: diagnostic_level::OK,
+            name: "rtk".into(),
+            message: "fixed".into(),
+            hardware_id: "ZED-F9P".into(),
+            values: vec![("num_sv".into(), "24".into()), ("h_acc".into(), "0.012".into())],
+        };
+        let b = encode::encode_payload(Vec::new(), 0, "", &Payload::Diagnostic(Arc::new(s.clone())));
+        let d = diagnostic_status(&b).unwrap();
+        assert_eq!((d.level, d.name, d.message, d.hardware_id, d.values), (s.level, s.name, s.message, s.hardware_id, s.values));
+        for cut in 0..b.len() {
+            assert!(diagnostic_status(&b[..cut]).is_err());
+        }
     }
 
     #[test]

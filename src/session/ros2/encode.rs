@@ -3,7 +3,7 @@
 
 use super::cdr::CdrWriter;
 use crate::geom::{Pose, Quat, Vec3};
-use crate::sample::{CarrierSolution, FixType, GnssFix, Image, Imu, MagneticField, Odometry, Payload};
+use crate::sample::{CarrierSolution, DiagnosticStatus, FixType, GnssFix, Image, Imu, MagneticField, Odometry, Payload, TwistWithCovariance};
 use crate::sample::Intrinsics;
 
 /// ROS 2 type (`pkg/msg/Type`) of the message a payload becomes.
@@ -16,6 +16,8 @@ pub fn ros_type(payload: &Payload) -> &'static str {
         Payload::Fix(_) => "sensor_msgs/msg/NavSatFix",
         Payload::CameraInfo(_) => "sensor_msgs/msg/CameraInfo",
         Payload::Raw(_) => RAW_BYTES_TYPE,
+        Payload::Twist(_) => "geometry_msgs/msg/TwistWithCovarianceStamped",
+        Payload::Diagnostic(_) => "diagnostic_msgs/msg/DiagnosticStatus",
     }
 }
 
@@ -55,6 +57,9 @@ pub fn encode_payload(buf: Vec<u8>, stamp_ns: i64, frame_id: &str, payload: &Pay
         Payload::Fix(f) => nav_sat_fix(&mut w, stamp_ns, frame_id, f),
         Payload::Raw(bytes) => uint8_multi_array(&mut w, bytes),
         Payload::CameraInfo(k) => camera_info(&mut w, stamp_ns, frame_id, k),
+        Payload::Twist(t) => twist_with_covariance(&mut w, stamp_ns, frame_id, t),
+        // DiagnosticStatus has no header: its time is the MCAP log time.
+        Payload::Diagnostic(d) => diagnostic_status(&mut w, d),
     }
     w.into_inner()
 }
@@ -130,6 +135,25 @@ fn nav_sat_fix(w: &mut CdrWriter, stamp_ns: i64, frame_id: &str, f: &GnssFix) {
     w.f64(f.height_m);
     w.f64s(&f.position_cov_enu);
     w.u8(COVARIANCE_TYPE_KNOWN);
+}
+
+fn twist_with_covariance(w: &mut CdrWriter, stamp_ns: i64, frame_id: &str, t: &TwistWithCovariance) {
+    header(w, stamp_ns, frame_id);
+    vec3(w, t.linear);
+    vec3(w, t.angular);
+    w.f64s(&t.cov);
+}
+
+fn diagnostic_status(w: &mut CdrWriter, d: &DiagnosticStatus) {
+    w.u8(d.level);
+    w.string(&d.name);
+    w.string(&d.message);
+    w.string(&d.hardware_id);
+    w.u32(d.values.len() as u32);
+    for (k, v) in &d.values {
+        w.string(k);
+        w.string(v);
+    }
 }
 
 fn uint8_multi_array(w: &mut CdrWriter, bytes: &[u8]) {
