@@ -228,7 +228,6 @@ impl OfflineImu {
         // One packet every 25 ticks of 10 kHz: packet index = measurement index.
         let k = (ticks / (10_000 / mti300::IMU_RATE_HZ as u64)) as usize;
         let k = k.min(self.table.len() - 1);
-        debug!(k, ticks, counter = ?s.packet_counter, "offline IMU packet");
         if k + 1 == self.table.len() {
             self.done = true;
         }
