@@ -196,6 +196,10 @@ pub struct ZedF9p {
     silence: Duration,
     last_rtcm: Option<Instant>,
     pending: VecDeque<Sample>,
+    /// Stream offset of the first byte in `raw` not yet handed out, and the end of the last
+    /// frame seen: an epoch's raw bytes end with its last frame.
+    raw_base: u64,
+    last_frame_end: u64,
     drops: u64,
     last_seq: Option<u64>,
 }
@@ -279,6 +283,8 @@ impl ZedF9p {
             silence: opts.silence,
             last_rtcm: None,
             pending: VecDeque::new(),
+            raw_base: 0,
+            last_frame_end: 0,
             drops: 0,
             last_seq: None,
         })
@@ -298,8 +304,15 @@ impl ZedF9p {
         self.receiver.write_all(bytes).map_err(|e| device_error(&self.name, e))
     }
 
+    /// The bytes read up to the end of the last frame seen (the rest stays for the next
+    /// epoch), so each epoch's raw message holds that epoch's frames even when one read
+    /// brought several epochs.
     fn take_raw(&mut self) -> Vec<u8> {
-        self.raw.lock().map(|mut v| std::mem::take(&mut *v)).unwrap_or_default()
+        let Ok(mut v) = self.raw.lock() else { return Vec::new() };
+        let cut = (self.last_frame_end.saturating_sub(self.raw_base) as usize).min(v.len());
+        let rest = v.split_off(cut);
+        self.raw_base += cut as u64;
+        std::mem::replace(&mut *v, rest)
     }
 
     /// Next complete epoch, with the host time of the read that completed it and the raw
@@ -312,13 +325,14 @@ impl ZedF9p {
                     self.last_epoch = Instant::now();
                     return Ok((g, host, self.take_raw()));
                 }
-                Ok(Some(ReceiverEvent::Frame { message: Some(UbxMessage::RxmRtcm(r)), .. })) => {
+                Ok(Some(ReceiverEvent::Frame { frame, message, .. })) => {
+                    self.last_frame_end = self.last_frame_end.max(frame.offset + frame.bytes.len() as u64);
+                    let Some(UbxMessage::RxmRtcm(r)) = message else { continue };
                     if r.crc_failed {
                         warn!(device = %self.name, message_type = r.message_type, "receiver reports an RTCM3 CRC failure");
                     }
                     self.last_rtcm = Some(Instant::now());
                 }
-                Ok(Some(_)) => {}
                 Ok(None) => {
                     let quiet = self.last_epoch.elapsed();
                     if quiet >= self.silence {

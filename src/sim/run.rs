@@ -253,10 +253,14 @@ fn measurement_source(ms: Vec<SimMeasurement>, topic: &str, frame: &str, clock: 
     }))
 }
 
+/// The first error of an emulator-backed source; the run fails with it at the end.
+type SourceError = Arc<std::sync::Mutex<Option<crate::daemon::device::DeviceError>>>;
+
 /// An emulator-backed serial device (`sim::serial`) as a source. A device error ends the
-/// source with an error in the log (the run goes on with the other devices).
+/// source and is kept in `error`, so the run reports it instead of a short stream.
 fn serial_source(
     d: &DeviceConfig,
+    error: SourceError,
     mut next: impl FnMut() -> Result<Option<(HostTime, Vec<Sample>)>, crate::daemon::device::DeviceError> + Send + 'static,
 ) -> Source {
     let name = d.name.clone();
@@ -265,6 +269,9 @@ fn serial_source(
         Ok(None) => None,
         Err(e) => {
             tracing::error!(device = %name, error = %e, "simulated serial device stopped");
+            if let Ok(mut slot) = error.lock() {
+                slot.get_or_insert(e);
+            }
             None
         }
     }))
@@ -408,6 +415,7 @@ pub fn run(opts: &SimOptions) -> Result<SimOutcome, SimError> {
     let mut writers = Vec::new();
     let mut sources: Vec<Source> = Vec::new();
     let schedule = sensors::rtk_schedule(duration);
+    let source_error: SourceError = Arc::default();
     for (plan, d) in plans.iter().zip(&cfg.devices) {
         let opts_w = cfg.recording.writer_options(d.compression);
         let defs = plan.streams.iter().map(|(s, _)| s.clone()).collect();
@@ -425,7 +433,7 @@ pub fn run(opts: &SimOptions) -> Result<SimOutcome, SimError> {
                 let mut imu = serial::OfflineImu::new(d, out, start)?;
                 let info = imu.describe().info;
                 recording.manifest.devices.insert(plan.name.clone(), info);
-                serial_source(d, move || imu.next_arrival())
+                serial_source(d, source_error.clone(), move || imu.next_arrival())
             }
             DeviceKind::SimZedF9p => {
                 let errors = sensors::GnssErrors { baseline_km: sim.rtk_baseline_km, ..Default::default() };
@@ -433,7 +441,7 @@ pub fn run(opts: &SimOptions) -> Result<SimOutcome, SimError> {
                 let mut gnss = serial::OfflineGnss::new(d, ms, start)?;
                 let info = gnss.describe().info;
                 recording.manifest.devices.insert(plan.name.clone(), info);
-                serial_source(d, move || gnss.next_arrival())
+                serial_source(d, source_error.clone(), move || gnss.next_arrival())
             }
             DeviceKind::SimGroundTruth => measurement_source(sensors::simulate_ground_truth(&traj, TRUTH_RATE), "/ground_truth/odom", "w", clock),
             other => return Err(SimError::RealDevice(d.name.clone(), other.as_str())),
@@ -475,7 +483,8 @@ pub fn run(opts: &SimOptions) -> Result<SimOutcome, SimError> {
             heap.push(Reverse((a.host.real_ns, i)));
         }
     }
-    drop(sources); // stops the render threads
+    drop(sources); // stops the render threads and the emulators
+    let device_err = source_error.lock().ok().and_then(|mut s| s.take());
     let mut finish_err = None;
     for w in writers {
         match w.finish() {
@@ -484,10 +493,13 @@ pub fn run(opts: &SimOptions) -> Result<SimOutcome, SimError> {
         }
     }
     let stop = clock.host(duration);
-    let ok = result.is_ok() && finish_err.is_none();
+    let ok = result.is_ok() && finish_err.is_none() && device_err.is_none();
     let dir = recording.dir.clone();
     let manifest = recording.finish(stop, ok)?;
     result?;
+    if let Some(e) = device_err {
+        return Err(e.into());
+    }
     if let Some(e) = finish_err {
         return Err(e.into());
     }
