@@ -168,8 +168,14 @@ fn world(seconds: f64) -> Arc<SimWorld> {
 /// switches to the configured rate at its next epoch): (samples per topic, host mono times of
 /// `topic`, device times of `topic`).
 fn read_for(p: &mut dyn Producer, seconds: f64, topic: &str) -> (BTreeMap<String, usize>, Vec<u64>, Vec<i64>) {
+    // `Silent` is what the daemon counts and reads on after; anything else fails the test.
+    let mut next = |p: &mut dyn Producer| match p.next() {
+        Ok(v) => v,
+        Err(sensorbox::daemon::device::DeviceError::Silent { .. }) => Vec::new(),
+        Err(e) => panic!("{e}"),
+    };
     'first: loop {
-        for s in p.next().unwrap() {
+        for s in next(p) {
             if s.stream.as_str() == topic {
                 break 'first;
             }
@@ -179,7 +185,7 @@ fn read_for(p: &mut dyn Producer, seconds: f64, topic: &str) -> (BTreeMap<String
     let mut counts = BTreeMap::new();
     let (mut hosts, mut devs) = (Vec::new(), Vec::new());
     while began.elapsed().as_secs_f64() < seconds {
-        for s in p.next().unwrap() {
+        for s in next(p) {
             *counts.entry(s.stream.to_string()).or_insert(0) += 1;
             if s.stream.as_str() == topic {
                 hosts.push(s.host_time.mono_ns);
