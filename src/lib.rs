@@ -14,3 +14,5 @@ pub mod timesync;
 pub mod config;
 pub mod daemon;
 pub mod ctl;
+pub mod devices;
+pub mod decode;

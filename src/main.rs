@@ -52,6 +52,8 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Decode a raw MTi-300 or ZED-F9P capture (or the raw topic of a recording) message by message.
+    Decode(sensorbox::decode::DecodeArgs),
     /// The acquisition daemon: opens every configured device, records on command (control socket).
     Daemon {
         /// Box configuration (default: the built-in simulated box, config/sim.toml).
@@ -167,6 +169,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::from(sensorbox::daemon::service::run(config.as_deref(), socket, data_root) as u8))
         }
         Command::Ctl { socket, json, command } => Ok(ctl_cmd(&socket, json, command)),
+        Command::Decode(args) => sensorbox::decode::run(args),
         Command::Demo { out, duration, profile, seed } => demo(out, duration, profile, seed),
     }
 }

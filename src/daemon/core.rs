@@ -57,18 +57,19 @@ pub fn free_bytes(path: &Path) -> Option<u64> {
 fn factory_for(cfg: &DeviceConfig, world: Option<Arc<SimWorld>>) -> Factory {
     let cfg = cfg.clone();
     Box::new(move || match cfg.kind {
-        DeviceKind::SimD435 | DeviceKind::SimT265 | DeviceKind::SimMti300 | DeviceKind::SimZedF9p | DeviceKind::SimGroundTruth => {
+        // The simulated MTi-300 and ZED-F9P are emulators speaking Xbus and UBX on a pty, read by
+        // the real drivers; the other simulated devices are the models at real-time pace.
+        DeviceKind::SimMti300 | DeviceKind::SimZedF9p => {
+            crate::sim::serial::open_emulated(&cfg, world.clone().expect("a simulated world exists for sim kinds"))
+        }
+        DeviceKind::SimD435 | DeviceKind::SimT265 | DeviceKind::SimGroundTruth => {
             simdev::open(&cfg, world.clone().expect("a simulated world exists for sim kinds"))
         }
+        DeviceKind::Mti300 | DeviceKind::ZedF9p => crate::devices::open(&cfg),
         DeviceKind::D435 | DeviceKind::T265 => Err(DeviceError::NotBuiltIn {
             device: cfg.name.clone(),
             kind: cfg.kind.as_str().into(),
             why: "RealSense support (realsense-rust behind the `realsense` cargo feature) is not in this build".into(),
-        }),
-        DeviceKind::Mti300 | DeviceKind::ZedF9p => Err(DeviceError::NotBuiltIn {
-            device: cfg.name.clone(),
-            kind: cfg.kind.as_str().into(),
-            why: "the serial device driver is not wired into this build yet".into(),
         }),
     })
 }

@@ -62,7 +62,6 @@ pub fn describe(cfg: &DeviceConfig, world: &SimWorld) -> Result<DeviceDescriptio
 pub fn open(cfg: &DeviceConfig, world: Arc<SimWorld>) -> Result<Box<dyn Producer>, DeviceError> {
     let desc = describe(cfg, &world)?;
     let name = cfg.name.as_str();
-    let link = format!("{name}_link");
     let items: Vec<(StreamId, Arc<str>, SimMeasurement)> = match cfg.kind {
         DeviceKind::SimD435 => return Ok(Box::new(LiveCamera::new(cfg, desc, world))),
         DeviceKind::SimT265 => {
@@ -70,26 +69,15 @@ pub fn open(cfg: &DeviceConfig, world: Arc<SimWorld>) -> Result<Box<dyn Producer
             let frame: Arc<str> = Arc::from(format!("{name}_odom_frame"));
             world.t265_measurements(cfg).into_iter().map(|m| (topic.clone(), frame.clone(), m)).collect()
         }
-        DeviceKind::SimMti300 => {
-            let out = world.imu_measurements(cfg);
-            let frame: Arc<str> = Arc::from(link.as_str());
-            let (d, m) = (StreamId::new("/imu/data"), StreamId::new("/imu/mag"));
-            let mut v: Vec<_> = out.imu.into_iter().map(|x| (d.clone(), frame.clone(), x)).chain(out.mag.into_iter().map(|x| (m.clone(), frame.clone(), x))).collect();
-            v.sort_by(|a, b| (a.2.true_t + a.2.latency_s).total_cmp(&(b.2.true_t + b.2.latency_s)));
-            v
-        }
-        DeviceKind::SimZedF9p => {
-            let topic = StreamId::new("/gnss/fix");
-            let frame: Arc<str> = Arc::from(link.as_str());
-            world.gnss_measurements(cfg).into_iter().map(|m| (topic.clone(), frame.clone(), m)).collect()
-        }
         DeviceKind::SimGroundTruth => {
             let topic = StreamId::new("/ground_truth/odom");
             let frame: Arc<str> = Arc::from("w");
             sensors::simulate_ground_truth(&world.traj, TRUTH_RATE).into_iter().map(|m| (topic.clone(), frame.clone(), m)).collect()
         }
         other => {
-            return Err(DeviceError::NotBuiltIn { device: name.into(), kind: other.as_str().into(), why: "not a simulated kind".into() })
+            // sim-mti300 and sim-zed-f9p are byte-level emulators read by the real drivers
+            // (`sim::serial`), not models replayed here.
+            return Err(DeviceError::NotBuiltIn { device: name.into(), kind: other.as_str().into(), why: "not a model-replayed simulated kind".into() })
         }
     };
     let lap = lap_seconds(&world);
