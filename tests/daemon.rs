@@ -103,9 +103,12 @@ fn assert_complete(session: &Path) {
     }
     for (topic, hz) in nominal {
         let s = info["streams"].as_array().unwrap().iter().find(|s| s["topic"] == topic.as_str()).unwrap_or_else(|| panic!("{topic} missing"));
+        assert_eq!(s["drops"], 0, "{topic} drops");
+        if hz == 0.0 {
+            continue; // irregular by nature (raw bytes per read)
+        }
         let rate = s["rate_hz"].as_f64().unwrap();
         assert!((rate - hz).abs() <= 0.05 * hz, "{topic}: {rate:.2} Hz, nominal {hz}");
-        assert_eq!(s["drops"], 0, "{topic} drops");
     }
 }
 
