@@ -110,6 +110,12 @@ impl Producer for Replay {
         if self.items.is_empty() {
             return Err(DeviceError::Ended { device: self.desc.name.clone() });
         }
+        if self.idx == 0 && self.lap == 0 {
+            // A device that starts streaming does not emit the past: skip what was due before
+            // the first call (building the world and the other devices takes a moment).
+            let now_t = (mono_now().saturating_sub(self.world.start.mono_ns)) as f64 * 1e-9;
+            self.idx = self.items.partition_point(|(_, _, m)| m.true_t + m.latency_s < now_t);
+        }
         if self.idx >= self.items.len() {
             self.idx = 0;
             self.lap += 1;
@@ -231,6 +237,12 @@ impl Producer for LiveCamera {
     }
 
     fn next(&mut self) -> Result<Vec<Sample>, DeviceError> {
+        if self.k == 0 {
+            // Start at the current frame, not at the world's time 0.
+            let now_t = (mono_now().saturating_sub(self.world.start.mono_ns)) as f64 * 1e-9;
+            let device_now = self.clock.offset_s + now_t * (1.0 + self.clock.drift);
+            self.k = ((device_now - self.clock.offset_s - self.first) / self.period).ceil().max(0.0) as u64;
+        }
         loop {
             let k = self.k;
             self.k += 1;

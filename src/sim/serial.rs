@@ -307,10 +307,12 @@ impl EpochSource for GnssEpochs {
         if self.realtime {
             let period_ns = period.as_nanos().max(1) as i64;
             let now = HostTime::now().real_ns as i64;
-            let mut k = (now - first_ns + period_ns / 2).div_euclid(period_ns);
-            if let Some(last) = self.last_k {
-                k = k.max(last + 1);
-            }
+            // The first epoch is the one due now; after it the receiver never skips one (the
+            // emulator thread being late on a busy host is not a receiver losing an epoch).
+            let k = match self.last_k {
+                Some(last) => last + 1,
+                None => (now - first_ns + period_ns / 2).div_euclid(period_ns),
+            };
             self.last_k = Some(k);
             // The model is at 10 Hz; at another configured rate the nearest model epoch is used.
             let model_period = if n > 1 { (self.ms[1].device_time.ns - first_ns).max(1) } else { period_ns };

@@ -620,7 +620,10 @@ impl<M: MotionSource, T: TimeSource> Emulator<M, T> {
         self.next_tick = schedule.next_tick_after(tick);
         let Some(due) = schedule.due_at(tick) else { return Ok(true) };
         self.time.wait_until(tick as f64 / SAMPLE_TIME_FINE_HZ as f64);
-        // A stall in real time can leave the clock past this tick: such packets are lost.
+        // A device stall (an injected fault) leaves the clock well past this tick: such packets
+        // are lost, as a real device that hung loses them. Being a little late is only the
+        // emulator thread waiting for a core on a busy host: a real MTi-300 would not skip
+        // those samples, so they are sent late (its buffer) rather than dropped.
         let late = self.time.now_s() - tick as f64 / SAMPLE_TIME_FINE_HZ as f64;
         let mut garbage = Vec::new();
         let mut corrupt = false;
@@ -651,7 +654,7 @@ impl<M: MotionSource, T: TimeSource> Emulator<M, T> {
             }
         }
         self.packet_index += 1;
-        let lost_to_stall = late > 0.05;
+        let lost_to_stall = late > 0.5;
         let packet = self.build_packet(tick, &due);
         self.packet_counter = self.packet_counter.wrapping_add(1);
         if drop_now || lost_to_stall {
