@@ -202,6 +202,121 @@ pub struct DeviceConfig {
     pub port: Option<String>,
     #[serde(default)]
     pub baud: Option<u32>,
+    /// RTK corrections forwarded to the receiver (kinds `zed-f9p`, `sim-zed-f9p`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub corrections: Option<CorrectionsConfig>,
+}
+
+/// `[device.corrections]`: where RTCM3 corrections come from; exactly one of `ntrip` and
+/// `serial`. Every frame is CRC-24Q checked before it is written to the receiver.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct CorrectionsConfig {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ntrip: Option<NtripSourceConfig>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub serial: Option<SerialSourceConfig>,
+}
+
+/// An NTRIP caster (v1 or v2 over TCP).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct NtripSourceConfig {
+    pub host: String,
+    #[serde(default = "default_ntrip_port")]
+    pub port: u16,
+    pub mountpoint: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub user: Option<String>,
+    /// Written into session manifests as `(redacted)`.
+    #[serde(default, skip_serializing_if = "Option::is_none", serialize_with = "redacted")]
+    pub password: Option<String>,
+    /// NTRIP protocol version: 1 or 2.
+    #[serde(default = "default_ntrip_version")]
+    pub version: u8,
+    /// Upload the latest fix as GGA (virtual-reference-station casters need it).
+    #[serde(default)]
+    pub send_gga: bool,
+    #[serde(default = "default_gga_interval")]
+    pub gga_interval_s: f64,
+    /// Reconnect back-off doubles from 0.5 s up to this.
+    #[serde(default = "default_reconnect_max")]
+    pub reconnect_max_s: f64,
+}
+
+/// A serial link carrying RTCM3 (the base station's radio).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SerialSourceConfig {
+    pub port: String,
+    #[serde(default = "default_radio_baud")]
+    pub baud: u32,
+}
+
+fn default_ntrip_port() -> u16 {
+    2101
+}
+fn default_ntrip_version() -> u8 {
+    2
+}
+fn default_gga_interval() -> f64 {
+    10.0
+}
+fn default_reconnect_max() -> f64 {
+    30.0
+}
+fn default_radio_baud() -> u32 {
+    38_400
+}
+
+fn redacted<S: serde::Serializer>(v: &Option<String>, s: S) -> Result<S::Ok, S::Error> {
+    match v {
+        Some(_) => s.serialize_some("(redacted)"),
+        None => s.serialize_none(),
+    }
+}
+
+impl CorrectionsConfig {
+    /// What is wrong with it, naming the key under `at` (e.g. `device[5].corrections`).
+    pub fn check(&self, at: &str) -> Result<(), String> {
+        match (&self.ntrip, &self.serial) {
+            (Some(_), Some(_)) => return Err(format!("{at}: give either `ntrip` or `serial`, not both")),
+            (None, None) => return Err(format!("{at}: needs `ntrip = {{ host, mountpoint, ... }}` or `serial = {{ port, baud }}`")),
+            _ => {}
+        }
+        if let Some(n) = &self.ntrip {
+            if n.host.trim().is_empty() {
+                return Err(format!("{at}.ntrip.host is empty"));
+            }
+            if n.mountpoint.trim().is_empty() || n.mountpoint.contains(char::is_whitespace) || n.mountpoint.starts_with('/') {
+                return Err(format!("{at}.ntrip.mountpoint = {:?}: a mountpoint name without spaces or a leading '/'", n.mountpoint));
+            }
+            if n.port == 0 {
+                return Err(format!("{at}.ntrip.port = 0: must be 1..=65535"));
+            }
+            if !matches!(n.version, 1 | 2) {
+                return Err(format!("{at}.ntrip.version = {}: must be 1 or 2", n.version));
+            }
+            if !(1.0..=600.0).contains(&n.gga_interval_s) {
+                return Err(format!("{at}.ntrip.gga_interval_s = {}: must be within 1..=600", n.gga_interval_s));
+            }
+            if !(0.5..=600.0).contains(&n.reconnect_max_s) {
+                return Err(format!("{at}.ntrip.reconnect_max_s = {}: must be within 0.5..=600", n.reconnect_max_s));
+            }
+            if n.password.is_some() && n.user.is_none() {
+                return Err(format!("{at}.ntrip.password is set but `user` is not"));
+            }
+        }
+        if let Some(s) = &self.serial {
+            if s.port.trim().is_empty() {
+                return Err(format!("{at}.serial.port is empty"));
+            }
+            if !(1200..=4_000_000).contains(&s.baud) {
+                return Err(format!("{at}.serial.baud = {}: must be within 1200..=4000000", s.baud));
+            }
+        }
+        Ok(())
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -237,6 +352,12 @@ impl BoxConfig {
             }
             if !seen.insert(d.name.clone()) {
                 return Err(format!("device[{i}].name = {:?} is used twice", d.name));
+            }
+            if let Some(c) = &d.corrections {
+                if !matches!(d.kind, DeviceKind::ZedF9p | DeviceKind::SimZedF9p) {
+                    return Err(format!("device[{i}].corrections ({:?}): only kinds zed-f9p and sim-zed-f9p take RTK corrections, not {}", d.name, d.kind.as_str()));
+                }
+                c.check(&format!("device[{i}].corrections ({:?})", d.name))?;
             }
         }
         if self.recording.flush_interval_ms == 0 || self.recording.flush_interval_ms > 1000 {
@@ -277,6 +398,54 @@ mod tests {
         let e = BoxConfig::parse(&text, Path::new("x.toml")).unwrap_err().to_string();
         assert!(e.starts_with("x.toml: "), "{e}");
         assert!(e.contains("chunk_byts"), "{e}");
+    }
+
+    fn gnss_with(corrections: &str) -> Result<BoxConfig, String> {
+        let text = format!("[[device]]\nname = \"gnss\"\nkind = \"zed-f9p\"\nport = \"/dev/ttyACM0\"\n[device.corrections]\n{corrections}\n");
+        BoxConfig::parse(&text, Path::new("rtk.toml")).map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn corrections_ntrip_and_serial_parse_with_defaults() {
+        let c = gnss_with("ntrip = { host = \"caster.example\", mountpoint = \"MP1\", user = \"u\", password = \"p\", version = 1, send_gga = true }").unwrap();
+        let n = c.devices[0].corrections.as_ref().unwrap().ntrip.clone().unwrap();
+        assert_eq!((n.port, n.version, n.send_gga, n.gga_interval_s, n.reconnect_max_s), (2101, 1, true, 10.0, 30.0));
+        assert_eq!(n.password.as_deref(), Some("p"));
+        let c = gnss_with("serial = { port = \"/dev/ttyUSB1\" }").unwrap();
+        assert_eq!(c.devices[0].corrections.as_ref().unwrap().serial.as_ref().unwrap().baud, 38_400);
+        // Table form works as well.
+        let c = gnss_with("[device.corrections.ntrip]\nhost = \"h\"\nmountpoint = \"M\"\nport = 2102").unwrap();
+        assert_eq!(c.devices[0].corrections.as_ref().unwrap().ntrip.as_ref().unwrap().port, 2102);
+    }
+
+    #[test]
+    fn bad_corrections_name_the_key() {
+        for (text, want) in [
+            ("ntrip = { host = \"h\", mountpoint = \"M\", version = 3 }", "corrections (\"gnss\").ntrip.version = 3"),
+            ("ntrip = { host = \"h\", mountpoint = \"M\", passwd = \"x\" }", "passwd"),
+            ("ntrip = { host = \"h\" }", "mountpoint"),
+            ("ntrip = { host = \"\", mountpoint = \"M\" }", "ntrip.host is empty"),
+            ("ntrip = { host = \"h\", mountpoint = \"M\", gga_interval_s = 0.1 }", "gga_interval_s = 0.1"),
+            ("ntrip = { host = \"h\", mountpoint = \"M\", password = \"x\" }", "`user` is not"),
+            ("ntrip = { host = \"h\", mountpoint = \"M\", port = 70000 }", "port"),
+            ("ntrip = { host = \"h\", mountpoint = \"M\" }\nserial = { port = \"/dev/x\" }", "not both"),
+            ("", "needs `ntrip"),
+            ("serial = { port = \"/dev/x\", baud = 7 }", "serial.baud = 7"),
+            ("radio = { port = \"/dev/x\" }", "radio"),
+        ] {
+            let e = gnss_with(text).unwrap_err();
+            assert!(e.starts_with("rtk.toml: ") && e.contains(want), "{text:?}: {e}");
+        }
+        let text = "[[device]]\nname = \"imu\"\nkind = \"mti300\"\n[device.corrections]\nserial = { port = \"/dev/x\" }\n";
+        let e = BoxConfig::parse(text, Path::new("t.toml")).unwrap_err().to_string();
+        assert!(e.contains("device[0].corrections") && e.contains("mti300"), "{e}");
+    }
+
+    #[test]
+    fn the_manifest_copy_of_the_config_hides_the_password() {
+        let c = gnss_with("ntrip = { host = \"h\", mountpoint = \"M\", user = \"u\", password = \"secret\" }").unwrap();
+        let t = toml::Table::try_from(&c).unwrap().to_string();
+        assert!(!t.contains("secret") && t.contains("(redacted)"), "{t}");
     }
 
     #[test]

@@ -108,6 +108,57 @@ fn render_status(v: &Value) -> String {
         if state.contains(':') {
             out.push_str(&format!("    {state}\n"));
         }
+        if let Some(c) = d.get("corrections").filter(|c| c.is_object()) {
+            out.push_str(&corrections_line(c));
+        }
     }
     out
+}
+
+/// `    rtcm ntrip://host:2101/MP (v2): connected, 1234 frames, 0 CRC failures, 56 confirmed, age 0.4 s`
+fn corrections_line(c: &Value) -> String {
+    let n = |k: &str| c[k].as_u64().unwrap_or(0);
+    let age = c["age_s"].as_f64().map(|a| format!("{a:.1} s")).unwrap_or_else(|| "-".into());
+    let receiver = match c["receiver_age_s"].as_array().map(|a| (a[0].as_f64(), a.get(1).and_then(Value::as_f64))) {
+        Some((Some(lo), Some(hi))) => format!(" (receiver {lo}-{hi} s)"),
+        Some((Some(lo), None)) => format!(" (receiver >= {lo} s)"),
+        _ => String::new(),
+    };
+    let mut line = format!(
+        "    rtcm {}: {}, {} frames, {} CRC failures, {} confirmed, age {age}{receiver}",
+        c["source"].as_str().unwrap_or("?"),
+        c["state"].as_str().unwrap_or("?"),
+        n("frames"),
+        n("crc_failures"),
+        n("rxm_rtcm_confirmed"),
+    );
+    if n("reconnects") > 0 {
+        line.push_str(&format!(", {} reconnects", n("reconnects")));
+    }
+    if n("write_errors") > 0 {
+        line.push_str(&format!(", {} write errors", n("write_errors")));
+    }
+    line.push('\n');
+    line
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn status_shows_the_correction_link_under_its_device() {
+        let v = serde_json::json!({
+            "class": "STATUS", "recording": null,
+            "devices": [{
+                "name": "gnss", "kind": "zed-f9p", "state": "streaming", "streams": [], "source_drops": 0,
+                "queue_drops": 0, "queue_max": 1, "queue_capacity": 200, "rtk": "fixed", "h_acc_m": 0.014,
+                "corrections": { "source": "ntrip://caster:2101/MP (v2)", "state": "connected", "frames": 120,
+                    "crc_failures": 1, "rxm_rtcm_confirmed": 118, "age_s": 0.42, "receiver_age_s": [0.0, 1.0], "reconnects": 2 }
+            }]
+        });
+        let text = render(&v);
+        let line = text.lines().find(|l| l.trim_start().starts_with("rtcm")).expect(&text);
+        assert_eq!(line, "    rtcm ntrip://caster:2101/MP (v2): connected, 120 frames, 1 CRC failures, 118 confirmed, age 0.4 s (receiver 0-1 s), 2 reconnects");
+    }
 }

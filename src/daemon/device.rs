@@ -2,6 +2,8 @@
 //! samples, each call blocking until the device has produced some. One thread per device runs
 //! it (see `producer.rs`); the device code itself never sees channels, files or sessions.
 
+use std::sync::Arc;
+
 use crate::geom::Pose;
 use crate::sample::Sample;
 use crate::session::manifest::{DeviceInfo, StreamInfo};
@@ -47,4 +49,16 @@ pub enum DeviceError {
 pub trait Producer: Send {
     fn describe(&self) -> DeviceDescription;
     fn next(&mut self) -> Result<Vec<Sample>, DeviceError>;
+    /// Live figures the device keeps besides its samples (e.g. the RTK correction link),
+    /// shown by `status`; read from the control thread while the producer runs.
+    fn live_status(&self) -> Option<Arc<dyn LiveStatus>> {
+        None
+    }
+}
+
+/// A device's own live status: `status` puts `snapshot()` under `key()` in the device's
+/// object. Computed when asked, so ages are current; it must be cheap and never block long.
+pub trait LiveStatus: Send + Sync {
+    fn key(&self) -> &'static str;
+    fn snapshot(&self) -> serde_json::Value;
 }

@@ -13,7 +13,7 @@ use crossbeam_channel::{bounded, select, Receiver, Sender, TrySendError};
 use serde_json::{json, Value};
 use tracing::{error, info, warn};
 
-use super::device::{DeviceDescription, DeviceError, Producer};
+use super::device::{DeviceDescription, DeviceError, LiveStatus, Producer};
 use super::events::Events;
 use crate::sample::{CarrierSolution, GnssFix, HostTime, Image, Odometry, Payload, Sample};
 use crate::session::ros2::encode::StaticTransform;
@@ -106,6 +106,8 @@ pub struct DeviceRuntime {
     pub name: String,
     pub kind: String,
     pub desc: Mutex<Option<DeviceDescription>>,
+    /// The producer's own live status (kept after the device is lost, showing its last state).
+    pub live: Mutex<Option<Arc<dyn LiveStatus>>>,
     pub state: Mutex<DeviceState>,
     pub streams: Mutex<BTreeMap<String, LiveStream>>,
     pub latest: Mutex<Latest>,
@@ -151,7 +153,7 @@ impl DeviceRuntime {
             CarrierSolution::Float => "float",
             CarrierSolution::None => "none",
         });
-        json!({
+        let mut v = json!({
             "name": self.name,
             "kind": self.kind,
             "state": self.state.lock().unwrap().label(),
@@ -163,7 +165,14 @@ impl DeviceRuntime {
             "writer_lag_max_ms": self.lag_max_ns.load(Ordering::Relaxed) as f64 * 1e-6,
             "rtk": rtk,
             "h_acc_m": latest.fix.as_ref().map(|(_, f)| f.h_acc_m),
-        })
+        });
+        drop(latest);
+        drop(streams);
+        let live = self.live.lock().unwrap().clone();
+        if let (Some(l), Some(obj)) = (live, v.as_object_mut()) {
+            obj.insert(l.key().to_string(), l.snapshot());
+        }
+        v
     }
 }
 
@@ -175,6 +184,7 @@ pub fn spawn_device(name: &str, kind: &str, factory: Factory, queue: usize, even
         name: name.into(),
         kind: kind.into(),
         desc: Mutex::new(None),
+        live: Mutex::new(None),
         state: Mutex::new(DeviceState::Opening),
         streams: Mutex::new(BTreeMap::new()),
         latest: Mutex::new(Latest::default()),
@@ -216,6 +226,7 @@ fn producer_thread(rt: Arc<DeviceRuntime>, factory: Factory, events: Arc<Events>
             }
         };
         *rt.desc.lock().unwrap() = Some(producer.describe());
+        *rt.live.lock().unwrap() = producer.live_status();
         *rt.state.lock().unwrap() = DeviceState::Streaming;
         if was_lost {
             info!(device = rt.name, "device back");

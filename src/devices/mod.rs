@@ -4,6 +4,7 @@
 //! turns what it reads into [`Sample`](crate::sample::Sample)s of the one sample model. The
 //! simulated box runs the same producers against byte-level emulators (`sim::serial`).
 
+pub mod corrections;
 pub mod mti300;
 pub mod zed_f9p;
 

@@ -1,5 +1,6 @@
 //! The u-blox ZED-F9P RTK receiver on a serial port: `/gnss/fix`, `/gnss/vel`, `/gnss/rtk`
-//! and `/gnss/raw`.
+//! and `/gnss/raw`; with `[device.corrections]` also `/gnss/rtcm`, the RTCM3 frames forwarded
+//! to the receiver (see [`super::corrections`]).
 //!
 //! Opening polls MON-VER (firmware, PROTVER, extensions into the manifest) and configures the
 //! rover outputs through `sensorbox-ublox` (NAV-PVT at 10 Hz, HPPOSLLH, COV, STATUS, RELPOSNED,
@@ -21,9 +22,10 @@ use sensorbox_ublox::sample::GnssSample;
 use sensorbox_ublox::ubx::{CarrierSolution as UbxCarrier, FixType as UbxFix, UbxMessage};
 use tracing::{info, warn};
 
+use super::corrections::{describe_source, CorrectionLink, RTCM_TOPIC};
 use super::{base_info, link_frame, mount_frames, port_of, stream};
 use crate::config::DeviceConfig;
-use crate::daemon::device::{DeviceDescription, DeviceError, Producer};
+use crate::daemon::device::{DeviceDescription, DeviceError, LiveStatus, Producer};
 use crate::geom::Vec3;
 use crate::sample::*;
 use crate::session::ros2::encode::RAW_BYTES_TYPE;
@@ -202,6 +204,8 @@ pub struct ZedF9p {
     last_frame_end: u64,
     drops: u64,
     last_seq: Option<u64>,
+    /// The RTK correction link, when configured. Dropped (thread stopped) with the producer.
+    corrections: Option<CorrectionLink>,
 }
 
 impl ZedF9p {
@@ -260,12 +264,22 @@ impl ZedF9p {
             d.insert("simulated".into(), "byte-level ZED-F9P emulator on a pseudo-terminal (sensorbox-ublox)".into());
         }
         let rate = opts.rover.rate_hz;
-        let streams = vec![
+        let mut streams = vec![
             stream(FIX_TOPIC, "sensor_msgs/msg/NavSatFix", &name, &link, rate, TimeDomain::Gnss),
             stream(VEL_TOPIC, "geometry_msgs/msg/TwistWithCovarianceStamped", &name, &link, rate, TimeDomain::Gnss),
             stream(RTK_TOPIC, "diagnostic_msgs/msg/DiagnosticStatus", &name, &link, rate, TimeDomain::Gnss),
             stream(RAW_TOPIC, RAW_BYTES_TYPE, &name, &link, 0.0, TimeDomain::Host),
         ];
+        let corrections = match &cfg.corrections {
+            Some(c) => {
+                // A second handle on the port: the link writes while this producer reads.
+                let writer = receiver.port_mut().try_clone().map_err(|e| DeviceError::Failed { device: name.clone(), reason: format!("{path}: cannot clone the port for corrections: {e}") })?;
+                streams.push(stream(RTCM_TOPIC, RAW_BYTES_TYPE, &name, &link, 0.0, TimeDomain::Host));
+                info.details.insert("corrections".into(), describe_source(c));
+                Some(CorrectionLink::start(&name, c, writer, Arc::from(link.as_str()))?)
+            }
+            None => None,
+        };
         info!(device = %name, firmware = %info.firmware, keys = report.acknowledged.len(), retries = report.retries, "ZED-F9P configured");
         let description = DeviceDescription { name: name.clone(), info, streams, frames: mount_frames(cfg) };
         Ok(ZedF9p {
@@ -287,6 +301,7 @@ impl ZedF9p {
             last_frame_end: 0,
             drops: 0,
             last_seq: None,
+            corrections,
         })
     }
 
@@ -299,9 +314,18 @@ impl ZedF9p {
         self.receiver.stream_stats().clone()
     }
 
-    /// Write correction bytes (RTCM3 frames already CRC-checked) to the receiver.
+    /// Write correction bytes (RTCM3 frames already CRC-checked) to the receiver; through the
+    /// correction link's handle when one runs, so the two never interleave.
     pub fn write_corrections(&mut self, bytes: &[u8]) -> Result<(), DeviceError> {
-        self.receiver.write_all(bytes).map_err(|e| device_error(&self.name, e))
+        match &self.corrections {
+            Some(link) => link.write(bytes).map_err(|e| device_error(&self.name, UbxError::Io(e))),
+            None => self.receiver.write_all(bytes).map_err(|e| device_error(&self.name, e)),
+        }
+    }
+
+    /// The correction link, when configured.
+    pub fn corrections(&self) -> Option<&CorrectionLink> {
+        self.corrections.as_ref()
     }
 
     /// The bytes read up to the end of the last frame seen (the rest stays for the next
@@ -323,11 +347,20 @@ impl ZedF9p {
                 Ok(Some(ReceiverEvent::Epoch(g))) => {
                     let host = HostTime::now();
                     self.last_epoch = Instant::now();
+                    if let Some(link) = &self.corrections {
+                        link.note_epoch(&g, host.real_ns as i64);
+                    }
                     return Ok((g, host, self.take_raw()));
                 }
                 Ok(Some(ReceiverEvent::Frame { frame, message, .. })) => {
                     self.last_frame_end = self.last_frame_end.max(frame.offset + frame.bytes.len() as u64);
+                    if let (Some(UbxMessage::NavPvt(p)), Some(link)) = (&message, &self.corrections) {
+                        link.note_receiver_age(p.last_correction_age);
+                    }
                     let Some(UbxMessage::RxmRtcm(r)) = message else { continue };
+                    if let Some(link) = &self.corrections {
+                        link.note_rxm_rtcm(&r);
+                    }
                     if r.crc_failed {
                         warn!(device = %self.name, message_type = r.message_type, "receiver reports an RTCM3 CRC failure");
                     }
@@ -393,7 +426,15 @@ impl Producer for ZedF9p {
             return Ok(self.pending.drain(..).collect());
         }
         let (g, host, raw) = self.next_epoch()?;
-        Ok(self.samples_of(&g, host, raw))
+        let mut out = self.samples_of(&g, host, raw);
+        if let Some(link) = &self.corrections {
+            out.extend(link.take_samples());
+        }
+        Ok(out)
+    }
+
+    fn live_status(&self) -> Option<Arc<dyn LiveStatus>> {
+        self.corrections.as_ref().map(|l| l.status.clone() as Arc<dyn LiveStatus>)
     }
 }
 

@@ -1,6 +1,7 @@
 //! The simulated sensor box: a vineyard block, a robot driving a loop around one row, and
 //! models of every sensor at its real rate with its datasheet errors.
 
+pub mod base_station;
 pub mod camera;
 pub mod layout;
 pub mod rng;

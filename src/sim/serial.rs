@@ -34,6 +34,7 @@ use sensorbox_xsens::ids::BaudRate;
 use serialport::TTYPort;
 use tracing::debug;
 
+use super::base_station::SimBaseStation;
 use super::sensors::{ImuOutput, SimMeasurement};
 use super::world::SimWorld;
 use crate::config::{DeviceConfig, DeviceKind};
@@ -366,8 +367,34 @@ impl Write for GatedPort {
 
 /// The real [`ZedF9p`] producer reading an emulated ZED-F9P on a pty.
 pub struct EmulatedZedF9p {
+    // Dropped in this order: the producer (and its correction link), then the receiver, then
+    // the base station feeding the link.
     producer: ZedF9p,
     _emulator: ubx_emu::EmulatorHandle,
+    _base: Option<SimBaseStation>,
+}
+
+/// The simulated device's configuration with its correction source resolved: in real time a
+/// `serial` source on port `pty` is the simulated base station's radio (started here; it stands
+/// at the rover's first position); offline (`sensorbox sim`) there are no corrections, because
+/// the offline source reads epochs itself and records no correction stream. An NTRIP source is
+/// used as configured (a real caster).
+fn with_sim_corrections(cfg: &DeviceConfig, ms: &[SimMeasurement], realtime: bool) -> Result<(DeviceConfig, Option<SimBaseStation>), DeviceError> {
+    let mut cfg = cfg.clone();
+    if !realtime {
+        cfg.corrections = None;
+        return Ok((cfg, None));
+    }
+    let Some(serial) = cfg.corrections.as_mut().and_then(|c| c.serial.as_mut()).filter(|s| s.port == "pty") else {
+        return Ok((cfg, None));
+    };
+    let Payload::Fix(f) = &ms[0].payload else { unreachable!("GNSS model yields Fix payloads") };
+    let base = SimBaseStation::spawn(f.lat_deg, f.lon_deg, f.height_m).map_err(|e| DeviceError::Failed {
+        device: cfg.name.clone(),
+        reason: format!("cannot start the simulated base station's radio on a pty: {e}"),
+    })?;
+    serial.port = base.path.clone();
+    Ok((cfg, Some(base)))
 }
 
 impl EmulatedZedF9p {
@@ -375,6 +402,8 @@ impl EmulatedZedF9p {
         if ms.is_empty() {
             return Err(failed(cfg, "simulated ZED-F9P", "the GNSS model produced no epochs"));
         }
+        let (cfg, base) = with_sim_corrections(cfg, &ms, realtime)?;
+        let cfg = &cfg;
         use serialport::SerialPort;
         let (mut master, slave) = TTYPort::pair().map_err(|e| failed(cfg, "cannot open a pty for the ZED-F9P emulator", e))?;
         master.set_timeout(Duration::from_millis(5)).map_err(|e| failed(cfg, "pty", e))?;
@@ -395,7 +424,7 @@ impl EmulatedZedF9p {
         opts.rover.port = ReceiverPort::Usb;
         opts.simulated = true;
         let producer = ZedF9p::with_port(cfg, &path, host, opts)?;
-        Ok(EmulatedZedF9p { producer, _emulator: emulator })
+        Ok(EmulatedZedF9p { producer, _emulator: emulator, _base: base })
     }
 
     pub fn producer(&self) -> &ZedF9p {
@@ -409,6 +438,9 @@ impl Producer for EmulatedZedF9p {
     }
     fn next(&mut self) -> Result<Vec<Sample>, DeviceError> {
         self.producer.next()
+    }
+    fn live_status(&self) -> Option<Arc<dyn crate::daemon::device::LiveStatus>> {
+        self.producer.live_status()
     }
 }
 

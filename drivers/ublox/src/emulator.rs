@@ -179,6 +179,8 @@ struct Emulator<P> {
     cfg: BTreeMap<u32, u64>,
     nak_keys: Vec<u32>,
     corrupt_next: bool,
+    /// When the last RTCM3 frame came in: NAV-PVT's lastCorrectionAge.
+    last_rtcm_in: Option<Instant>,
     rng: u64,
     index: u64,
     start: Instant,
@@ -420,6 +422,7 @@ impl<P: Read + Write> Emulator<P> {
             cfg: default_config(),
             nak_keys: Vec::new(),
             corrupt_next: false,
+            last_rtcm_in: None,
             rng: 0x9E37_79B9_7F4A_7C15,
             index: 0,
             start: Instant::now(),
@@ -552,6 +555,7 @@ impl<P: Read + Write> Emulator<P> {
             }
             FrameKind::Rtcm3 { message_type } => {
                 let n = frame.bytes.len() as u64;
+                self.last_rtcm_in = Some(Instant::now());
                 self.stat(|s| {
                     s.rtcm3_frames_in += 1;
                     s.rtcm3_bytes_in += n;
@@ -639,7 +643,13 @@ impl<P: Read + Write> Emulator<P> {
                 self.ubx(id::NAV_STATUS, &encode_nav_status(e, itow, uptime))?;
             }
             if due(self.rate(keys::NAV_PVT)) {
-                self.ubx(id::NAV_PVT, &encode_nav_pvt(e, itow))?;
+                let mut p = encode_nav_pvt(e, itow);
+                // flags3 bits 1..4: the age of the last correction input (0: none received).
+                if let Some(t) = self.last_rtcm_in {
+                    let code = crate::ubx::correction_age_code(t.elapsed().as_secs_f64()) as u16;
+                    p[78..80].copy_from_slice(&(code << 1).to_le_bytes());
+                }
+                self.ubx(id::NAV_PVT, &p)?;
             }
             if due(self.rate(keys::NAV_HPPOSLLH)) {
                 self.ubx(id::NAV_HPPOSLLH, &encode_nav_hpposllh(e, itow))?;

@@ -234,6 +234,26 @@ pub struct NavPvt {
     pub s_acc: f64,
     pub head_acc: f64,
     pub p_dop: f64,
+    /// flags3 bits 1..4, lastCorrectionAge: 0 not available, 1..=12 an age interval
+    /// (see [`correction_age_interval_s`]).
+    pub last_correction_age: u8,
+}
+
+/// The age interval (s) a NAV-PVT `lastCorrectionAge` code stands for (u-blox F9 HPG 1.32
+/// interface description): 1 = [0, 1), 2 = [1, 2), 3 = [2, 5), 4 = [5, 10), 5 = [10, 15),
+/// 6 = [15, 20), 7 = [20, 30), 8 = [30, 45), 9 = [45, 60), 10 = [60, 90), 11 = [90, 120),
+/// 12 = [120, inf); 0 (not available) and reserved codes give None.
+pub fn correction_age_interval_s(code: u8) -> Option<(f64, f64)> {
+    const EDGES: [f64; 13] = [0.0, 1.0, 2.0, 5.0, 10.0, 15.0, 20.0, 30.0, 45.0, 60.0, 90.0, 120.0, f64::INFINITY];
+    match code {
+        1..=12 => Some((EDGES[code as usize - 1], EDGES[code as usize])),
+        _ => None,
+    }
+}
+
+/// The `lastCorrectionAge` code for an age (s), as the receiver would report it.
+pub fn correction_age_code(age_s: f64) -> u8 {
+    (1..=12u8).find(|&c| correction_age_interval_s(c).is_some_and(|(_, hi)| age_s < hi)).unwrap_or(12)
 }
 
 /// NAV-HPPOSLLH with the high-precision parts folded in (degrees, metres).
@@ -530,6 +550,8 @@ pub fn decode_ubx(frame: &Frame) -> Result<UbxMessage, UbxDecodeError> {
                 s_acc: p.speed_accuracy_raw() as f64 * 1e-3,
                 head_acc: p.heading_accuracy_raw() as f64 * 1e-5,
                 p_dop: p.pdop_raw() as f64 * 1e-2,
+                // flags3 (X2) is at payload offset 78 (the crate has checked the length, 92).
+                last_correction_age: payload.get(78..80).map_or(0, |f| ((u16::from_le_bytes([f[0], f[1]]) >> 1) & 0x0F) as u8),
             })
         }
         PacketRef::NavHpPosLlh(p) => UbxMessage::NavHpPosLlh(NavHpPosLlh {
@@ -641,6 +663,40 @@ mod tests {
         assert_eq!(days_from_civil(1970, 1, 1), 0);
         assert_eq!(days_from_civil(2019, 4, 22), 18008);
         assert_eq!(days_from_civil(2000, 3, 1), 11017);
+    }
+
+    #[test]
+    fn correction_age_codes_and_intervals_agree() {
+        assert_eq!(correction_age_interval_s(0), None);
+        assert_eq!(correction_age_interval_s(13), None);
+        assert_eq!(correction_age_interval_s(1), Some((0.0, 1.0)));
+        assert_eq!(correction_age_interval_s(11), Some((90.0, 120.0)));
+        assert_eq!(correction_age_interval_s(12).unwrap().0, 120.0);
+        for (age, code) in [(0.0, 1), (0.99, 1), (1.0, 2), (4.9, 3), (59.0, 9), (100.0, 11), (1e6, 12)] {
+            assert_eq!(correction_age_code(age), code, "{age}");
+            let (lo, hi) = correction_age_interval_s(code).unwrap();
+            assert!(lo <= age && age < hi);
+        }
+    }
+
+    #[test]
+    fn nav_pvt_flags3_gives_the_correction_age() {
+        let e = crate::emulator::EmulatedEpoch {
+            utc_ns: 1_555_967_960_000_000_000, lat_deg: 1.0, lon_deg: 2.0, height_m: 3.0, h_msl_m: 2.0,
+            vel_ned_mps: [0.0; 3], fix_type: FixType::Fix3D, carrier: CarrierSolution::Float, h_acc_m: 0.1,
+            v_acc_m: 0.1, s_acc_mps: 0.1, pos_cov_ned_m2: [0.0; 6], vel_cov_ned_m2s2: [0.0; 6], num_sv: 9,
+        };
+        let mut p = crate::emulator::encode_nav_pvt(&e, 1000);
+        let dec = |p: &[u8]| {
+            let bytes = ubx_frame(id::NAV_PVT.0, id::NAV_PVT.1, p);
+            decode_ubx(&Frame { kind: FrameKind::Ubx { class: id::NAV_PVT.0, id: id::NAV_PVT.1 }, offset: 0, bytes }).unwrap()
+        };
+        let UbxMessage::NavPvt(m) = dec(&p) else { panic!() };
+        assert_eq!(m.last_correction_age, 0);
+        // invalidLlh (bit 0) set too: it must not leak into the age.
+        p[78] = (3 << 1) | 1;
+        let UbxMessage::NavPvt(m) = dec(&p) else { panic!() };
+        assert_eq!(m.last_correction_age, 3);
     }
 
     #[test]
