@@ -303,3 +303,96 @@ fn ntrip_v1_corrections_through_the_producer() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     run(1);
 }
+
+// ---------------------------------------------------------------------------------------------
+// The simulated box: the real daemon binary, the simulated ZED-F9P with its simulated base
+// station radio (config/sim.toml's `serial = { port = "pty" }`), through `sensorbox ctl`.
+// ---------------------------------------------------------------------------------------------
+
+fn bin() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_sensorbox"));
+    c.env("RUST_LOG", "warn");
+    c
+}
+
+struct Daemon(Child);
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// config/sim.toml with only its GNSS device (and its correction source as documented there).
+fn gnss_only_sim_config() -> String {
+    let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/sim.toml")).unwrap();
+    let mut cfg: toml::Table = toml::from_str(&text).unwrap();
+    let devices = cfg["device"].as_array().unwrap().iter().filter(|d| d["kind"].as_str() == Some("sim-zed-f9p")).cloned().collect::<Vec<_>>();
+    assert_eq!(devices.len(), 1);
+    assert_eq!(devices[0]["corrections"]["serial"]["port"].as_str(), Some("pty"), "sim.toml gives the simulated GNSS a correction source");
+    cfg.insert("device".into(), toml::Value::Array(devices));
+    cfg["recording"].as_table_mut().unwrap().insert("disk_reserve_gb".into(), toml::Value::Float(0.1));
+    toml::to_string(&cfg).unwrap()
+}
+
+#[test]
+fn simulated_box_forwards_its_base_station_and_ctl_status_shows_it() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("box.toml");
+    std::fs::write(&cfg, gnss_only_sim_config()).unwrap();
+    let socket = tmp.path().join("ctl.sock");
+    let root = tmp.path().join("data");
+    let _d = Daemon(bin().arg("daemon").arg("--config").arg(&cfg).arg("--socket").arg(&socket).arg("--data-root").arg(&root).spawn().unwrap());
+    let ctl = |args: &[&str]| bin().arg("ctl").arg("--socket").arg(&socket).args(args).output().unwrap();
+    let status = || -> Option<Value> { serde_json::from_slice(&ctl(&["--json", "status"]).stdout).ok() };
+    let gnss = |v: &Value| v["devices"].as_array().and_then(|a| a.iter().find(|d| d["name"] == "gnss").cloned());
+    let t0 = Instant::now();
+    let n = |v: &Value, k: &str| v[k].as_u64().unwrap_or(0);
+    // The base sends 5 frames a second; wait for some, confirmed by the receiver.
+    let c = loop {
+        if let Some(c) = status().as_ref().and_then(gnss).map(|g| g["corrections"].clone()) {
+            if n(&c, "frames") >= 10 && n(&c, "rxm_rtcm_confirmed") >= 5 {
+                break c;
+            }
+        }
+        assert!(t0.elapsed() < Duration::from_secs(60), "no corrections in the daemon's status: {:?}", status());
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    assert_eq!(c["state"], "connected", "{c:#}");
+    assert!(c["source"].as_str().unwrap().starts_with("serial:/dev/pts/"), "{c:#}");
+    assert_eq!(n(&c, "crc_failures"), 0, "{c:#}");
+    for t in ["1005", "1074", "1084", "1094", "1124"] {
+        assert!(n(&c["per_message_type"], t) >= 2, "{t}: {c:#}");
+    }
+    assert!(c["age_s"].as_f64().unwrap() < 2.5, "{c:#}");
+    let human = String::from_utf8(ctl(&["status"]).stdout).unwrap();
+    let line = human.lines().find(|l| l.trim_start().starts_with("rtcm serial:/dev/pts/")).unwrap_or_else(|| panic!("{human}"));
+    assert!(line.contains(": connected, ") && line.contains(" 0 CRC failures"), "{line}");
+
+    // A recording holds the forwarded frames as /gnss/rtcm, each a valid RTCM3 frame.
+    let start: Value = serde_json::from_slice(&ctl(&["--json", "start", "--name", "rtk"]).stdout).unwrap();
+    assert_eq!(start["class"], "ACK", "{start}");
+    std::thread::sleep(Duration::from_secs(3));
+    let stop: Value = serde_json::from_slice(&ctl(&["--json", "stop"]).stdout).unwrap();
+    assert_eq!(stop["class"], "ACK", "{stop}");
+    let dir = std::path::PathBuf::from(stop["dir"].as_str().unwrap());
+    struct Rtcm(Vec<Vec<u8>>);
+    impl sensorbox::session::inspect::ScanVisitor for Rtcm {
+        fn message(&mut self, c: &sensorbox::session::inspect::ChannelInfo, _: &mcap::records::MessageHeader, data: &[u8]) -> Result<(), sensorbox::session::inspect::Stop> {
+            if c.topic == "/gnss/rtcm" {
+                self.0.push(sensorbox::session::ros2::decode::uint8_multi_array(data).unwrap().to_vec());
+            }
+            Ok(())
+        }
+    }
+    let mut v = Rtcm(Vec::new());
+    for f in sensorbox::session::inspect::session_files(&dir).unwrap() {
+        sensorbox::session::inspect::scan_file(&f, &mut v).unwrap();
+    }
+    assert!(v.0.len() >= 10, "{} /gnss/rtcm messages in 3 s", v.0.len());
+    for m in &v.0 {
+        assert_eq!(rtcm_frames(m), vec![m.clone()], "each /gnss/rtcm message is one whole valid RTCM3 frame");
+    }
+}

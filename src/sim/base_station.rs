@@ -132,11 +132,11 @@ pub struct SimBaseStation {
 impl SimBaseStation {
     /// Starts sending at 1 Hz on the wall clock's whole seconds.
     pub fn spawn(lat_deg: f64, lon_deg: f64, h_m: f64) -> std::io::Result<Self> {
-        let (mut master, mut slave) = TTYPort::pair().map_err(std::io::Error::other)?;
+        let (mut master, slave) = TTYPort::pair().map_err(std::io::Error::other)?;
         let path = slave.name().ok_or_else(|| std::io::Error::other("pty without a name"))?;
-        // This end stays open (so the pty lives while the link reopens it) but must not lock
-        // the link out of opening it by path.
-        slave.set_exclusive(false).map_err(std::io::Error::other)?;
+        // This end stays open so the pty lives while the link (re)opens it by path. `pair`
+        // takes no lock on it; `set_exclusive(false)` would take a shared flock and lock the
+        // link's exclusive open out.
         master.set_timeout(Duration::from_millis(200)).map_err(std::io::Error::other)?;
         let ecef_m = ecef(lat_deg, lon_deg, h_m);
         let stop = Arc::new(AtomicBool::new(false));
