@@ -235,10 +235,11 @@ fn run(version: u8) {
     r.pump("the link to go down again", Duration::from_secs(10), |s| s["state"] != "connected");
     r.pump("every forwarded frame confirmed", Duration::from_secs(10), |s| n(s, "rxm_rtcm_confirmed") >= n(s, "forwarded"));
     // The link is down, so every forwarded frame is queued: one more epoch takes the rest.
-    r.pump("one more epoch", Duration::from_secs(5), {
-        let target = r.rtcm.len() as u64;
-        move |s| n(s, "forwarded") == target
-    });
+    for s in r.producer.next().expect("producer") {
+        if let (Payload::Raw(b), "/gnss/rtcm") = (&s.payload, s.stream.as_str()) {
+            r.rtcm.push((s.seq, s.host_time, b.to_vec()));
+        }
+    }
     let st = r.status();
     eprintln!("correction status: {st:#}");
 
@@ -255,32 +256,38 @@ fn run(version: u8) {
     for t in ["1005", "1077", "1087", "1097", "1127", "1230"] {
         assert!(n(&st["per_message_type"], t) > 0, "type {t} missing: {st:#}");
     }
-    assert_eq!(n(&st, "bytes"), r.rtcm.iter().map(|(_, _, b)| b.len() as u64).sum::<u64>());
+    assert_eq!(n(&st, "bytes"), r.rtcm.iter().map(|(_, _, b)| b.len() as u64).sum::<u64>(), "/gnss/rtcm holds every forwarded byte");
     assert!(n(&st, "gga_positions") > 0, "GGA built from the fixes for upload");
 
-    // /gnss/rtcm: one message per forwarded frame, numbered without gaps, host-timed, each a
-    // frame of the capture byte for byte; the corrupted copy is not among them.
-    assert_eq!(r.rtcm.len() as u64, frames);
+    // /gnss/rtcm: one message per read, numbered without gaps, host-timed in increasing order,
+    // each made of whole frames of the capture byte for byte; the corrupted copy is not among them.
     let now = HostTime::now();
+    let mut recorded: Vec<Vec<u8>> = Vec::new();
     for (i, (seq, t, bytes)) in r.rtcm.iter().enumerate() {
         assert_eq!(*seq, i as u64);
         assert!(t.real_ns >= started.real_ns && t.real_ns <= now.real_ns);
-        assert!(known.contains(bytes), "forwarded frame {i} is not a frame of the capture");
+        assert!(i == 0 || t.real_ns > r.rtcm[i - 1].1.real_ns, "message {i}: host times increase");
+        let fs = rtcm_frames(bytes);
+        assert_eq!(fs.iter().map(Vec::len).sum::<usize>(), bytes.len(), "message {i} is whole frames only");
+        for f in fs {
+            assert!(known.contains(&f), "a forwarded frame of message {i} is not a frame of the capture");
+            recorded.push(f);
+        }
     }
+    assert_eq!(recorded.len() as u64, frames);
     let corrupted = corrupted.lock().unwrap().clone();
     assert_eq!(corrupted.len(), 1);
-    assert!(!r.rtcm.iter().any(|(_, _, b)| *b == corrupted[0]));
+    assert!(!recorded.iter().any(|b| *b == corrupted[0]));
 
     // The receiver got exactly the recorded frames, in order and unchanged.
     let at_receiver = rtcm_frames(&r.tap.lock().unwrap());
-    let recorded: Vec<Vec<u8>> = r.rtcm.iter().map(|(_, _, b)| b.clone()).collect();
     assert_eq!(at_receiver.len(), recorded.len());
     assert!(at_receiver == recorded, "bytes at the receiver differ from /gnss/rtcm");
     assert_eq!(r.emulator.stats().rtcm3_frames_in, frames);
 
     let (count, median, max) = r.producer.corrections().unwrap().status.latency();
     eprintln!(
-        "RTK corrections NTRIP v{version} (str2str on loopback) -> ZedF9p producer -> emulated receiver pty: {frames} frames, {} bytes, {} CRC failures, {} reconnects; latency socket read -> serial write: median {:?}, max {:?} (n={count})",
+        "RTK corrections NTRIP v{version} (str2str on loopback) -> ZedF9p producer -> emulated receiver pty: {frames} frames, {} bytes, {} CRC failures, {} reconnects; latency socket read -> serial write: median {:?}, max {:?} (n={count} reads)",
         n(&st, "bytes"),
         n(&st, "crc_failures"),
         n(&st, "reconnects"),
@@ -391,8 +398,7 @@ fn simulated_box_forwards_its_base_station_and_ctl_status_shows_it() {
     for f in sensorbox::session::inspect::session_files(&dir).unwrap() {
         sensorbox::session::inspect::scan_file(&f, &mut v).unwrap();
     }
-    assert!(v.0.len() >= 10, "{} /gnss/rtcm messages in 3 s", v.0.len());
-    for m in &v.0 {
-        assert_eq!(rtcm_frames(m), vec![m.clone()], "each /gnss/rtcm message is one whole valid RTCM3 frame");
-    }
+    let frames: Vec<Vec<u8>> = v.0.iter().flat_map(|m| rtcm_frames(m)).collect();
+    assert!(frames.len() >= 10, "{} frames in /gnss/rtcm in 3 s", frames.len());
+    assert_eq!(frames.iter().map(Vec::len).sum::<usize>(), v.0.iter().map(Vec::len).sum::<usize>(), "/gnss/rtcm holds whole valid RTCM3 frames only");
 }

@@ -1,7 +1,7 @@
 //! RTK corrections for the ZED-F9P: a thread that reads RTCM3 from an NTRIP caster or a serial
 //! radio, forwards every CRC-24Q-valid frame to the receiver's port (through a cloned port
 //! handle, so the producer's reads never wait for it), records what it forwarded as
-//! `/gnss/rtcm`, and keeps the link's statistics for `ctl status`.
+//! `/gnss/rtcm` (one message per read: the whole frames that read completed), and keeps the link's statistics for `ctl status`.
 //!
 //! The CRC check and the NTRIP protocol (v1/v2, Basic auth, GGA upload, reconnect with
 //! exponential back-off) are `sensorbox_ublox::ntrip`'s; a serial link is reopened the same
@@ -174,7 +174,8 @@ impl CorrectionStatus {
         f(&mut g)
     }
 
-    /// Socket/port read to serial write done, every forwarded frame so far: (n, median, max).
+    /// Socket/port read to serial write done, one figure per read (its frames go out in one
+    /// write): (n, median of the last 2048, max).
     pub fn latency(&self) -> (u64, Option<Duration>, Duration) {
         self.with(|s| {
             let mut v: Vec<Duration> = s.latencies.iter().copied().collect();
@@ -380,23 +381,31 @@ impl LinkThread {
                     Vec::new()
                 }
             };
-            for f in frames {
+            // One write and one `/gnss/rtcm` message per read: the frames a read completed share
+            // its host time, and distinct messages with equal times would be ordered arbitrarily.
+            let mut at = 0;
+            while at < frames.len() {
+                let read_at = frames[at].read_at;
+                let end = at + frames[at..].iter().take_while(|f| f.read_at == read_at).count();
+                let group = &frames[at..end];
+                at = end;
+                let bytes: Vec<u8> = group.iter().flat_map(|f| f.frame.bytes.iter().copied()).collect();
                 let written = self.writer.lock().map_err(|_| io::Error::other("writer poisoned")).and_then(|mut w| {
-                    w.write_all(&f.frame.bytes)?;
+                    w.write_all(&bytes)?;
                     w.flush()
                 });
-                let latency = f.read_at.elapsed();
+                let latency = read_at.elapsed();
                 match written {
                     Ok(()) => {
                         write_warned = false;
-                        self.forwarded(f, latency);
+                        self.forwarded(read_at, bytes, group.len() as u64, latency);
                     }
                     Err(e) => {
                         if !write_warned {
                             warn!("writing corrections to the receiver: {e}");
                             write_warned = true;
                         }
-                        self.status.with(|s| s.write_errors += 1);
+                        self.status.with(|s| s.write_errors += group.len() as u64);
                     }
                 }
             }
@@ -411,8 +420,8 @@ impl LinkThread {
         self.status.with(|s| s.state = "stopped".into());
     }
 
-    fn forwarded(&mut self, f: CorrectionFrame, latency: Duration) {
-        let host = host_time_at(f.read_at);
+    fn forwarded(&mut self, read_at: Instant, bytes: Vec<u8>, frames: u64, latency: Duration) {
+        let host = host_time_at(read_at);
         let sample = Sample {
             stream: self.topic.clone(),
             seq: self.seq,
@@ -420,7 +429,7 @@ impl LinkThread {
             host_time: host,
             stamp_ns: host.real_ns as i64,
             frame_id: self.frame_id.clone(),
-            payload: Payload::Raw(Arc::from(f.frame.bytes)),
+            payload: Payload::Raw(Arc::from(bytes)),
         };
         self.seq += 1;
         let mut dropped = 0;
@@ -432,7 +441,7 @@ impl LinkThread {
             q.push_back(sample);
         }
         self.status.with(|s| {
-            s.forwarded += 1;
+            s.forwarded += frames;
             s.samples_dropped += dropped;
             s.last_forward = Some(Instant::now());
             s.latency_n += 1;
