@@ -181,6 +181,9 @@ struct Emulator<P> {
     corrupt_next: bool,
     /// When the last RTCM3 frame came in: NAV-PVT's lastCorrectionAge.
     last_rtcm_in: Option<Instant>,
+    /// The base's antenna reference point (ECEF, m) from the last RTCM3 1005/1006 received:
+    /// NAV-RELPOSNED is the rover relative to it.
+    base_ecef: Option<[f64; 3]>,
     rng: u64,
     index: u64,
     start: Instant,
@@ -347,6 +350,88 @@ pub fn encode_nav_status(e: &EmulatedEpoch, itow: u32, uptime_ms: u32) -> Vec<u8
     p
 }
 
+/// WGS-84 geodetic (deg, deg, m) to ECEF (m).
+pub fn ecef_of(lat_deg: f64, lon_deg: f64, h_m: f64) -> [f64; 3] {
+    const A: f64 = 6_378_137.0;
+    const F: f64 = 1.0 / 298.257_223_563;
+    let e2 = F * (2.0 - F);
+    let (lat, lon) = (lat_deg.to_radians(), lon_deg.to_radians());
+    let n = A / (1.0 - e2 * lat.sin().powi(2)).sqrt();
+    [(n + h_m) * lat.cos() * lon.cos(), (n + h_m) * lat.cos() * lon.sin(), (n * (1.0 - e2) + h_m) * lat.sin()]
+}
+
+/// NAV-RELPOSNED version 1 (64 bytes): the rover relative to the base whose ARP came in a
+/// 1005/1006, in NED at the rover (cm + 0.1 mm hp parts), accuracies from the position
+/// covariance. Without a base position (`refPosMiss`) or a carrier solution, relPosValid is 0.
+pub fn encode_nav_relposned(e: &EmulatedEpoch, itow: u32, base_ecef: Option<[f64; 3]>) -> Vec<u8> {
+    let rover = ecef_of(e.lat_deg, e.lon_deg, e.height_m);
+    let ned = base_ecef.map(|b| {
+        let d = [rover[0] - b[0], rover[1] - b[1], rover[2] - b[2]];
+        let (la, lo) = (e.lat_deg.to_radians(), e.lon_deg.to_radians());
+        let n = -la.sin() * lo.cos() * d[0] - la.sin() * lo.sin() * d[1] + la.cos() * d[2];
+        let east = -lo.sin() * d[0] + lo.cos() * d[1];
+        let down = -(la.cos() * lo.cos() * d[0] + la.cos() * lo.sin() * d[1] + la.sin() * d[2]);
+        [n, east, down]
+    });
+    let [n, east, down] = ned.unwrap_or([0.0; 3]);
+    let length = (n * n + east * east + down * down).sqrt();
+    let mut p = vec![0x01, 0];
+    p.extend_from_slice(&0u16.to_le_bytes()); // refStationId
+    p.extend_from_slice(&itow.to_le_bytes());
+    let parts: Vec<(i64, i64)> = [n, east, down, length].iter().map(|v| split_hp(*v, 1e4, 100)).collect();
+    for (cm, _) in &parts {
+        put_i32(&mut p, *cm);
+    }
+    put_i32(&mut p, q(east.atan2(n).to_degrees().rem_euclid(360.0), 1e5)); // relPosHeading
+    p.extend_from_slice(&[0u8; 4]);
+    for (_, hp) in &parts {
+        p.push(*hp as i8 as u8);
+    }
+    let c = e.pos_cov_ned_m2;
+    for var in [c[0], c[3], c[5], c[0] + c[3] + c[5]] {
+        put_u32(&mut p, q(var.max(0.0).sqrt(), 1e4));
+    }
+    put_u32(&mut p, 0); // accHeading: heading not valid
+    p.extend_from_slice(&[0u8; 4]);
+    let fix_ok = matches!(e.fix_type, FixType::Fix2D | FixType::Fix3D | FixType::GnssDeadReckoning);
+    let diff = e.carrier != CarrierSolution::None;
+    let valid = diff && base_ecef.is_some();
+    let flags = fix_ok as u32 | (diff as u32) << 1 | (valid as u32) << 2 | (e.carrier.to_bits() as u32) << 3 | (base_ecef.is_none() as u32) << 6;
+    p.extend_from_slice(&flags.to_le_bytes());
+    debug_assert_eq!(p.len(), 64);
+    p
+}
+
+/// MON-HW (60 bytes) of a healthy receiver: antenna OK and powered, constant noise level, AGC
+/// count and jamming indicator (the emulator models no RF front end).
+pub fn encode_mon_hw() -> Vec<u8> {
+    let mut p = vec![0u8; 16]; // pinSel, pinBank, pinDir, pinVal
+    p.extend_from_slice(&87u16.to_le_bytes()); // noisePerMS
+    p.extend_from_slice(&5461u16.to_le_bytes()); // agcCnt (of 8191)
+    p.extend_from_slice(&[2, 1, 0x01, 0]); // aStatus OK, aPower ON, flags rtcCalib, reserved
+    p.extend_from_slice(&0u32.to_le_bytes()); // usedMask
+    p.extend_from_slice(&[0u8; 17]); // VP
+    p.push(9); // jamInd
+    p.extend_from_slice(&[0u8; 2]);
+    p.extend_from_slice(&[0u8; 12]); // pinIrq, pullH, pullL
+    debug_assert_eq!(p.len(), 60);
+    p
+}
+
+/// TIM-TP (16 bytes): the next time pulse, at the next whole GPS second after `utc_ns`, in
+/// GNSS time base with UTC available; quantisation error 0.
+pub fn encode_tim_tp(utc_ns: i64, leap_seconds: i64) -> Vec<u8> {
+    let gps_ms = utc_ns.div_euclid(1_000_000) - GPS_EPOCH_UNIX_S * 1000 + leap_seconds * 1000;
+    let next = (gps_ms.div_euclid(1000) + 1) * 1000;
+    let mut p = Vec::with_capacity(16);
+    p.extend_from_slice(&(next.rem_euclid(WEEK_MS) as u32).to_le_bytes());
+    p.extend_from_slice(&0u32.to_le_bytes()); // towSubMS
+    p.extend_from_slice(&0i32.to_le_bytes()); // qErr
+    p.extend_from_slice(&(next.div_euclid(WEEK_MS) as u16).to_le_bytes());
+    p.extend_from_slice(&[0x02, 0]); // flags: GNSS time base, UTC available; refInfo
+    p
+}
+
 fn nmea_sentence(body: &str) -> Vec<u8> {
     let cs = body.bytes().fold(0u8, |a, b| a ^ b);
     format!("${body}*{cs:02X}\r\n").into_bytes()
@@ -423,6 +508,7 @@ impl<P: Read + Write> Emulator<P> {
             nak_keys: Vec::new(),
             corrupt_next: false,
             last_rtcm_in: None,
+            base_ecef: None,
             rng: 0x9E37_79B9_7F4A_7C15,
             index: 0,
             start: Instant::now(),
@@ -556,6 +642,13 @@ impl<P: Read + Write> Emulator<P> {
             FrameKind::Rtcm3 { message_type } => {
                 let n = frame.bytes.len() as u64;
                 self.last_rtcm_in = Some(Instant::now());
+                if matches!(message_type, 1005 | 1006) {
+                    if let Ok(v) = crate::rtcm3::decode_rtcm3_json(frame.rtcm3_body()) {
+                        if let (Some(x), Some(y), Some(z)) = (v["ecef_x"].as_f64(), v["ecef_y"].as_f64(), v["ecef_z"].as_f64()) {
+                            self.base_ecef = Some([x, y, z]);
+                        }
+                    }
+                }
                 self.stat(|s| {
                     s.rtcm3_frames_in += 1;
                     s.rtcm3_bytes_in += n;
@@ -656,6 +749,15 @@ impl<P: Read + Write> Emulator<P> {
             }
             if due(self.rate(keys::NAV_COV)) {
                 self.ubx(id::NAV_COV, &encode_nav_cov(e, itow))?;
+            }
+            if due(self.rate(keys::NAV_RELPOSNED)) {
+                self.ubx(id::NAV_RELPOSNED, &encode_nav_relposned(e, itow, self.base_ecef))?;
+            }
+            if due(self.rate(keys::MON_HW)) {
+                self.ubx(id::MON_HW, &encode_mon_hw())?;
+            }
+            if due(self.rate(keys::TIM_TP)) {
+                self.ubx(id::TIM_TP, &encode_tim_tp(e.utc_ns, self.config.leap_seconds))?;
             }
         }
         if self.config.nmea && self.protocol_on(keys::USBOUTPROT_NMEA) {
@@ -768,6 +870,30 @@ mod tests {
         let UbxMessage::MonVer(v) = dec(id::MON_VER, &mon_ver_payload()) else { panic!() };
         assert_eq!(v.firmware(), Some("HPG 1.32"));
         assert_eq!(v.protocol_version(), Some((27, 31)));
+    }
+
+    #[test]
+    fn relposned_mon_hw_tim_tp_decode_back() {
+        let e = epoch();
+        let itow = itow_ms(e.utc_ns, 18);
+        // Base 30 m north, 40 m east and 2 m above the rover's position: the rover is at
+        // N -30, E -40, D +2 from it (to well under a millimetre at this distance).
+        let lat_base = e.lat_deg + 30.0 / 111_132.0 * (1.0 + 0.0);
+        let base = ecef_of(lat_base, e.lon_deg, e.height_m);
+        let UbxMessage::NavRelPosNed(r) = dec(id::NAV_RELPOSNED, &encode_nav_relposned(&e, itow, Some(base))) else { panic!() };
+        assert!(r.rel_pos_valid && r.diff_soln && r.carr_soln == 2);
+        assert!((r.rel_pos_n + 30.0).abs() < 0.2, "{r:?}");
+        assert!(r.rel_pos_e.abs() < 1e-3 && r.rel_pos_d.abs() < 0.01, "{r:?}");
+        let len = (r.rel_pos_n.powi(2) + r.rel_pos_e.powi(2) + r.rel_pos_d.powi(2)).sqrt();
+        assert!((r.rel_pos_length - len).abs() < 2e-4, "{r:?}");
+        assert!((r.acc_n - 0.01).abs() < 1e-4 && (r.acc_d - 0.02).abs() < 1e-4);
+        let UbxMessage::NavRelPosNed(r) = dec(id::NAV_RELPOSNED, &encode_nav_relposned(&e, itow, None)) else { panic!() };
+        assert!(!r.rel_pos_valid, "no base position: not valid");
+        let UbxMessage::MonHw(h) = dec(id::MON_HW, &encode_mon_hw()) else { panic!() };
+        assert_eq!((h.antenna_status, h.antenna_power), (2, 1));
+        let UbxMessage::TimTp(t) = dec(id::TIM_TP, &encode_tim_tp(e.utc_ns, 18)) else { panic!() };
+        assert_eq!(t.tow, ((itow / 1000 + 1) as f64));
+        assert_eq!(t.week, 2050); // 2019-04-22 is in GPS week 2050
     }
 
     #[test]
