@@ -46,9 +46,10 @@ fn rtcm_frames(bytes: &[u8]) -> Vec<Vec<u8>> {
     out
 }
 
-/// The base station: a TCP server streaming the capture's frames, looping, about 25 kB/s. The
-/// `corrupt_at`-th frame it sends (counted over all connections) goes out with one body bit
-/// flipped; that copy is kept in `corrupted`.
+/// The base station: a TCP server streaming the capture's frames, looping, about 25 kB/s. Every
+/// 200th frame from the `corrupt_at`-th on (counted over all connections) goes out with one body
+/// bit flipped; those copies are kept in `corrupted`. Periodic, because the caster drops what
+/// arrives before the rover has connected, and when that happens depends on the machine's load.
 fn spawn_base_feed(frames: Vec<Vec<u8>>, corrupt_at: usize, corrupted: Arc<Mutex<Vec<Vec<u8>>>>, stop: Arc<AtomicBool>) -> u16 {
     let listener = TcpListener::bind("127.0.0.1:0").unwrap();
     let port = listener.local_addr().unwrap().port();
@@ -64,7 +65,7 @@ fn spawn_base_feed(frames: Vec<Vec<u8>>, corrupt_at: usize, corrupted: Arc<Mutex
             s.set_nonblocking(false).unwrap();
             while !stop.load(Ordering::Relaxed) {
                 let mut f = frames[i % frames.len()].clone();
-                if sent == corrupt_at {
+                if sent >= corrupt_at && (sent - corrupt_at) % 200 == 0 {
                     f[5] ^= 0x10;
                     corrupted.lock().unwrap().push(f.clone());
                 }
@@ -276,8 +277,8 @@ fn run(version: u8) {
     }
     assert_eq!(recorded.len() as u64, frames);
     let corrupted = corrupted.lock().unwrap().clone();
-    assert_eq!(corrupted.len(), 1);
-    assert!(!recorded.iter().any(|b| *b == corrupted[0]));
+    assert!(!corrupted.is_empty());
+    assert!(!recorded.iter().any(|b| corrupted.contains(b)), "a corrupted frame was recorded as forwarded");
 
     // The receiver got exactly the recorded frames, in order and unchanged.
     let at_receiver = rtcm_frames(&r.tap.lock().unwrap());
