@@ -279,3 +279,48 @@ fn a_bad_config_exits_2_naming_file_and_key() {
     assert_eq!(out.status.code(), Some(2), "no daemon: exit 2");
     assert!(String::from_utf8_lossy(&out.stderr).contains("cannot connect"));
 }
+
+/// Free bytes on the file system holding `path`.
+fn free_bytes(path: &Path) -> u64 {
+    let c = std::ffi::CString::new(path.as_os_str().as_encoded_bytes()).unwrap();
+    let mut s: libc::statvfs = unsafe { std::mem::zeroed() };
+    assert_eq!(unsafe { libc::statvfs(c.as_ptr(), &mut s) }, 0);
+    s.f_bavail as u64 * s.f_frsize as u64
+}
+
+#[test]
+fn low_disk_stops_the_recording_cleanly_and_watch_reports_it() {
+    let _one = serial();
+    // A reserve just below the free space now: the recording's own data crosses it within
+    // seconds, as a filling disk would.
+    let probe = tempfile::tempdir().unwrap();
+    let reserve_gb = (free_bytes(probe.path()) as f64 - 60e6) / 1e9;
+    let d = start_daemon(|c| c.replace("disk_reserve_gb = 0.1", &format!("disk_reserve_gb = {reserve_gb:.3}")));
+    let mut watch = bin().arg("ctl").arg("--socket").arg(&d.socket).args(["--json", "watch"]).stdout(std::process::Stdio::piped()).spawn().unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    let start = ctl_json(&d, &["start", "--name", "filling"]).unwrap();
+    assert_eq!(start["class"], "ACK", "{start}");
+    let session = session_dir(&start);
+    let t0 = Instant::now();
+    loop {
+        let st = ctl_json(&d, &["status"]).unwrap();
+        if st["recording"].is_null() {
+            break;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(60), "the recording did not stop on low disk");
+        std::thread::sleep(Duration::from_millis(300));
+    }
+    // Files finished, the manifest says why, the daemon goes on.
+    let info = info(&session);
+    assert!(info["files"].as_array().unwrap().iter().all(|f| f["finished"] == true));
+    let manifest = std::fs::read_to_string(session.join("session.toml")).unwrap();
+    assert!(manifest.contains("kind = \"disk-low\""), "{manifest}");
+    assert_eq!(ctl_json(&d, &["status"]).unwrap()["class"], "STATUS");
+    let _ = watch.kill();
+    let out = watch.wait_with_output().unwrap();
+    let events: Vec<Value> = String::from_utf8_lossy(&out.stdout).lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
+    let kinds: Vec<&str> = events.iter().filter_map(|e| e["event"].as_str()).collect();
+    for k in ["recording-started", "disk-low", "recording-stopped"] {
+        assert!(kinds.contains(&k), "watch did not report {k}: {kinds:?}");
+    }
+}
