@@ -21,7 +21,7 @@ use crate::geom::Pose;
 use crate::sample::*;
 use crate::sim::camera::{D435Profile, D435Sim};
 use crate::sim::rng::Rng;
-use crate::sim::run::{camera_topics, plan_device, stream_intrinsics, stream_pose_in_link, CAMERA_STREAMS};
+use crate::sim::run::{camera_stream_topics, frameset_samples, plan_device, stream_pose_in_link, CameraTopics};
 use crate::sim::sensors::{self, DeviceClock, SimMeasurement};
 use crate::sim::world::{SimWorld, TRUTH_RATE};
 use crate::timesync::StampEstimator;
@@ -157,8 +157,7 @@ struct LiveCamera {
     desc: DeviceDescription,
     world: Arc<SimWorld>,
     latest: Arc<(Mutex<Option<Arc<Rendered>>>, Condvar)>,
-    topics: Vec<(StreamId, StreamId, Arc<str>, Arc<Intrinsics>)>,
-    formats: [PixelFormat; 4],
+    topics: CameraTopics,
     clock: DeviceClock,
     first: f64,
     period: f64,
@@ -175,13 +174,7 @@ impl LiveCamera {
         let mut rng = world.root.fork(&cfg.name);
         let clock = DeviceClock::random(&mut rng, 30.0);
         let latest: Arc<(Mutex<Option<Arc<Rendered>>>, Condvar)> = Arc::new((Mutex::new(None), Condvar::new()));
-        let topics = CAMERA_STREAMS
-            .iter()
-            .map(|s| {
-                let (i, c) = camera_topics(&cfg.name, s);
-                (StreamId::new(&i), StreamId::new(&c), Arc::from(format!("{}_{s}_optical_frame", cfg.name)), Arc::new(stream_intrinsics(&profile, s)))
-            })
-            .collect();
+        let topics = camera_stream_topics(&cfg.name, &profile);
         // Renderer: newest pose first, as fast as the machine allows, at low priority so it
         // never competes with the writers.
         let (w, l, mount) = (world.clone(), Arc::downgrade(&latest), cfg.mount.pose());
@@ -221,7 +214,6 @@ impl LiveCamera {
             world,
             latest,
             topics,
-            formats: [PixelFormat::Rgb8, PixelFormat::Z16, PixelFormat::Y8, PixelFormat::Y8],
             clock,
             period,
             rng,
@@ -262,22 +254,15 @@ impl Producer for LiveCamera {
                 g.clone().unwrap()
             };
             let host = HostTime::now();
-            let data = [&rendered.color, &rendered.depth, &rendered.ir1, &rendered.ir2];
-            let mut out = Vec::with_capacity(8);
-            for i in 0..4 {
-                let keep = if i == 0 { !drop_color } else { !drop_stereo };
-                if !keep {
-                    continue;
-                }
-                let phase = if i == 0 { self.color_phase } else { 0.0 };
-                let (image_topic, info_topic, frame, k_info) = &self.topics[i];
-                let device_time = DeviceTime { domain: TimeDomain::Device, ns: self.clock.device_ns(t + phase) };
-                let fmt = self.formats[i];
-                let image = Image { width: k_info.width, height: k_info.height, format: fmt, step: k_info.width * fmt.bytes_per_pixel(), data: data[i].clone() };
-                for (stream, payload) in [(image_topic, Payload::Image(image)), (info_topic, Payload::CameraInfo(k_info.clone()))] {
-                    let stamp_ns = self.stamps.entry(stream.clone()).or_insert_with(|| StampEstimator::new(10.0)).stamp(device_time, host.real_ns);
-                    out.push(Sample { stream: stream.clone(), seq: k, device_time, host_time: host, stamp_ns, frame_id: frame.clone(), payload });
-                }
+            let images = [
+                (!drop_color, self.color_phase, rendered.color.clone()),
+                (!drop_stereo, 0.0, rendered.depth.clone()),
+                (!drop_stereo, 0.0, rendered.ir1.clone()),
+                (!drop_stereo, 0.0, rendered.ir2.clone()),
+            ];
+            let mut out = frameset_samples(&self.topics, images, &self.clock, t, k, host);
+            for s in &mut out {
+                s.stamp_ns = self.stamps.entry(s.stream.clone()).or_insert_with(|| StampEstimator::new(10.0)).stamp(s.device_time, host.real_ns);
             }
             return Ok(out);
         }

@@ -58,12 +58,7 @@ impl Bits {
 
 /// WGS-84 geodetic (deg, deg, m) to ECEF (m).
 pub fn ecef(lat_deg: f64, lon_deg: f64, h_m: f64) -> [f64; 3] {
-    const A: f64 = 6_378_137.0;
-    const F: f64 = 1.0 / 298.257_223_563;
-    let e2 = F * (2.0 - F);
-    let (lat, lon) = (lat_deg.to_radians(), lon_deg.to_radians());
-    let n = A / (1.0 - e2 * lat.sin().powi(2)).sqrt();
-    [(n + h_m) * lat.cos() * lon.cos(), (n + h_m) * lat.cos() * lon.sin(), (n * (1.0 - e2) + h_m) * lat.sin()]
+    crate::geodesy::geodetic_to_ecef(lat_deg, lon_deg, h_m).to_array()
 }
 
 /// RTCM 1005 (stationary antenna reference point, no height): GPS, GLONASS, Galileo, ECEF in 0.1 mm.

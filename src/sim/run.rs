@@ -277,6 +277,47 @@ fn serial_source(
     }))
 }
 
+/// Topic, camera_info topic, frame id and intrinsics of each of a D435's four image streams.
+pub(crate) type CameraTopics = Vec<(StreamId, StreamId, Arc<str>, Arc<Intrinsics>)>;
+
+pub(crate) fn camera_stream_topics(cam: &str, profile: &D435Profile) -> CameraTopics {
+    CAMERA_STREAMS
+        .iter()
+        .map(|s| {
+            let (i, c) = camera_topics(cam, s);
+            (StreamId::new(&i), StreamId::new(&c), arc(&format!("{cam}_{s}_optical_frame")), Arc::new(stream_intrinsics(profile, s)))
+        })
+        .collect()
+}
+
+/// The samples of one D435 frame set as they reach the host: each kept image (colour, depth,
+/// IR1, IR2, in `CAMERA_STREAMS` order) with its camera_info, stamped on the camera's clock at
+/// `t` plus the stream's phase. `stamp_ns` is left 0 for the caller's estimator.
+pub(crate) fn frameset_samples(
+    topics: &CameraTopics,
+    images: [(bool, f64, Arc<[u8]>); 4],
+    clock: &DeviceClock,
+    t: f64,
+    seq: u64,
+    host: HostTime,
+) -> Vec<Sample> {
+    const FORMATS: [PixelFormat; 4] = [PixelFormat::Rgb8, PixelFormat::Z16, PixelFormat::Y8, PixelFormat::Y8];
+    let mut samples = Vec::with_capacity(8);
+    for (i, (keep, phase, data)) in images.into_iter().enumerate() {
+        if !keep {
+            continue;
+        }
+        let (image_topic, info_topic, frame, k_info) = &topics[i];
+        let format = FORMATS[i];
+        let device_time = DeviceTime { domain: TimeDomain::Device, ns: clock.device_ns(t + phase) };
+        let image = Image { width: k_info.width, height: k_info.height, format, step: k_info.width * format.bytes_per_pixel(), data };
+        for (stream, payload) in [(image_topic, Payload::Image(image)), (info_topic, Payload::CameraInfo(k_info.clone()))] {
+            samples.push(Sample { stream: stream.clone(), seq, device_time, host_time: host, stamp_ns: 0, frame_id: frame.clone(), payload });
+        }
+    }
+    samples
+}
+
 /// A camera rendering its framesets on its own thread, `queue` framesets ahead of the writer.
 #[allow(clippy::too_many_arguments)]
 fn camera_source(
@@ -298,13 +339,7 @@ fn camera_source(
             let mut cam = D435Sim::new(profile, &mut rng.fork("render"));
             // One render thread per camera already; more would only contend for the cores.
             cam.threads = 1;
-            let topics: Vec<(StreamId, StreamId, Arc<str>, Arc<Intrinsics>)> = CAMERA_STREAMS
-                .iter()
-                .map(|s| {
-                    let (i, c) = camera_topics(&name, s);
-                    (StreamId::new(&i), StreamId::new(&c), arc(&format!("{name}_{s}_optical_frame")), Arc::new(stream_intrinsics(&profile, s)))
-                })
-                .collect();
+            let topics = camera_stream_topics(&name, &profile);
             let depth_optical = mount.compose(&stream_pose_in_link("depth"));
             // Colour and stereo sensors free-run on the camera's clock, a few ms apart.
             let color_phase = rng.range(0.0005, 0.003);
@@ -326,24 +361,14 @@ fn camera_source(
                 // USB 3 transfer of ~3 MB plus librealsense's processing: 15-35 ms.
                 let latency = 0.015 + rng.range(0.0, 0.02);
                 let host = clock.host(t + latency);
-                let mut samples = Vec::with_capacity(8);
+                let depth: Vec<u8> = frames.depth.iter().flat_map(|d| d.to_le_bytes()).collect();
                 let images = [
-                    (0, !drop_color, color_phase, frames.color, PixelFormat::Rgb8),
-                    (1, !drop_stereo, 0.0, frames.depth.iter().flat_map(|d| d.to_le_bytes()).collect(), PixelFormat::Z16),
-                    (2, !drop_stereo, 0.0, frames.ir1, PixelFormat::Y8),
-                    (3, !drop_stereo, 0.0, frames.ir2, PixelFormat::Y8),
+                    (!drop_color, color_phase, Arc::from(frames.color)),
+                    (!drop_stereo, 0.0, Arc::from(depth)),
+                    (!drop_stereo, 0.0, Arc::from(frames.ir1)),
+                    (!drop_stereo, 0.0, Arc::from(frames.ir2)),
                 ];
-                for (i, keep, phase, data, format) in images {
-                    if !keep {
-                        continue;
-                    }
-                    let (ref image_topic, ref info_topic, ref frame, ref k_info) = topics[i];
-                    let device_time = DeviceTime { domain: TimeDomain::Device, ns: dev_clock.device_ns(t + phase) };
-                    let image = Image { width: k_info.width, height: k_info.height, format, step: k_info.width * format.bytes_per_pixel(), data: Arc::from(data) };
-                    for (stream, payload) in [(image_topic, Payload::Image(image)), (info_topic, Payload::CameraInfo(k_info.clone()))] {
-                        samples.push(Sample { stream: stream.clone(), seq: k, device_time, host_time: host, stamp_ns: 0, frame_id: frame.clone(), payload });
-                    }
-                }
+                let samples = frameset_samples(&topics, images, &dev_clock, t, k, host);
                 if tx.send(Arrival { host, samples }).is_err() {
                     return; // the writer stopped
                 }
