@@ -324,3 +324,43 @@ fn low_disk_stops_the_recording_cleanly_and_watch_reports_it() {
         assert!(kinds.contains(&k), "watch did not report {k}: {kinds:?}");
     }
 }
+
+#[test]
+fn systemd_notify_ready_status_and_watchdog_from_the_pipeline() {
+    let _one = serial();
+    let tmp = tempfile::tempdir().unwrap();
+    let notify_path = tmp.path().join("notify.sock");
+    let notify = std::os::unix::net::UnixDatagram::bind(&notify_path).unwrap();
+    notify.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
+    let cfg = tmp.path().join("box.toml");
+    std::fs::write(&cfg, config_text(|c| c)).unwrap();
+    let socket = tmp.path().join("ctl.sock");
+    let mut child = bin()
+        .arg("daemon").arg("--config").arg(&cfg).arg("--socket").arg(&socket).arg("--data-root").arg(tmp.path().join("data"))
+        .env("NOTIFY_SOCKET", &notify_path)
+        .env("WATCHDOG_USEC", "2000000")
+        .spawn()
+        .unwrap();
+    let mut got = Vec::new();
+    let t0 = Instant::now();
+    let mut buf = [0u8; 4096];
+    while t0.elapsed() < Duration::from_secs(90) {
+        if let Ok(n) = notify.recv(&mut buf) {
+            got.push(String::from_utf8_lossy(&buf[..n]).to_string());
+        }
+        let ready = got.iter().any(|m| m == "READY=1");
+        let status = got.iter().any(|m| m.starts_with("STATUS=") && m.contains("imu") && m.contains("Hz"));
+        let watchdog = got.iter().filter(|m| *m == "WATCHDOG=1").count() >= 2;
+        if ready && status && watchdog {
+            break;
+        }
+    }
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    assert_eq!(child.wait().unwrap().code(), Some(0));
+    assert!(got.iter().any(|m| m == "READY=1"), "{got:?}");
+    assert!(got.iter().any(|m| m.starts_with("STATUS=")), "{got:?}");
+    assert!(got.iter().filter(|m| *m == "WATCHDOG=1").count() >= 2, "{got:?}");
+    // READY only once every device streams: the first STATUS with rates comes after it.
+    let ready_at = got.iter().position(|m| m == "READY=1").unwrap();
+    assert!(got[..ready_at].iter().all(|m| !m.starts_with("WATCHDOG")));
+}

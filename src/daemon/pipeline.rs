@@ -368,3 +368,82 @@ fn writer_thread(rt: Arc<DeviceRuntime>, rx: Receiver<Sample>, cmd: Receiver<Wri
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sample::{DeviceTime, StreamId, TimeDomain};
+    use std::sync::atomic::AtomicUsize;
+
+    /// A device that streams `per_open` samples and is then unplugged; the factory counts how
+    /// often it was (re)opened.
+    struct Flaky {
+        left: usize,
+        seq: u64,
+    }
+
+    impl Producer for Flaky {
+        fn describe(&self) -> DeviceDescription {
+            DeviceDescription { name: "flaky".into(), info: Default::default(), streams: Vec::new(), frames: Vec::new() }
+        }
+        fn next(&mut self) -> Result<Vec<Sample>, DeviceError> {
+            if self.left == 0 {
+                return Err(DeviceError::Lost { device: "flaky".into(), reason: "unplugged".into() });
+            }
+            self.left -= 1;
+            self.seq += 1;
+            std::thread::sleep(Duration::from_millis(2));
+            Ok(vec![Sample {
+                stream: StreamId::new("/x"),
+                seq: self.seq,
+                device_time: DeviceTime { domain: TimeDomain::Host, ns: 0 },
+                host_time: HostTime::now(),
+                stamp_ns: 0,
+                frame_id: Arc::from("x"),
+                payload: Payload::Raw(Arc::from(&[1u8][..])),
+            }])
+        }
+    }
+
+    #[test]
+    fn a_lost_device_is_reported_reopened_and_reported_back() {
+        let events = Arc::new(Events::default());
+        let rx = events.subscribe();
+        let opens = Arc::new(AtomicUsize::new(0));
+        let o = opens.clone();
+        let factory: Factory = Box::new(move || {
+            let n = o.fetch_add(1, Ordering::SeqCst) as u64;
+            Ok(Box::new(Flaky { left: 20, seq: n * 1000 }) as Box<dyn Producer>)
+        });
+        let rt = spawn_device("flaky", "test", factory, 64, events.clone());
+        let mut kinds = Vec::new();
+        let t0 = std::time::Instant::now();
+        while !(kinds.contains(&"device-lost".to_string()) && kinds.contains(&"device-back".to_string())) {
+            assert!(t0.elapsed() < Duration::from_secs(20), "events so far: {kinds:?}");
+            if let Ok(ev) = rx.recv_timeout(Duration::from_millis(100)) {
+                kinds.push(ev["event"].as_str().unwrap_or("").to_string());
+            }
+        }
+        assert!(opens.load(Ordering::SeqCst) >= 2, "reopened");
+        // Samples keep coming after the device is back.
+        let before = rt.streams.lock().unwrap()["/x"].messages;
+        std::thread::sleep(Duration::from_millis(200));
+        assert!(rt.streams.lock().unwrap()["/x"].messages > before);
+    }
+
+    #[test]
+    fn a_device_that_cannot_be_built_is_failed_not_retried() {
+        let events = Arc::new(Events::default());
+        let factory: Factory = Box::new(|| Err(DeviceError::NotBuiltIn { device: "cam".into(), kind: "d435".into(), why: "no SDK".into() }));
+        let rt = spawn_device("cam", "d435", factory, 16, events);
+        let t0 = std::time::Instant::now();
+        loop {
+            if let DeviceState::Failed(why) = &*rt.state.lock().unwrap() {
+                assert!(why.contains("not built into this sensorbox") && why.contains("d435"), "{why}");
+                break;
+            }
+            assert!(t0.elapsed() < Duration::from_secs(5));
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}

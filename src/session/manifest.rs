@@ -97,7 +97,7 @@ impl Default for TimeModel {
     }
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct DeviceInfo {
     /// Config kind: `d435`, `t265`, `mti300`, `zed-f9p`, or a `sim-` kind.

@@ -497,3 +497,58 @@ pub struct DeviceSummary {
     pub files: Vec<String>,
     pub streams: BTreeMap<String, StreamStats>,
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sample::{DeviceTime, HostTime, StreamId, TimeDomain};
+    use std::sync::Arc;
+
+    fn sample(seq: u64, t_ns: u64) -> Sample {
+        Sample {
+            stream: StreamId::new("/imu/raw"),
+            seq,
+            device_time: DeviceTime { domain: TimeDomain::Host, ns: t_ns as i64 },
+            host_time: HostTime { mono_ns: t_ns, real_ns: 1_700_000_000_000_000_000 + t_ns },
+            stamp_ns: 1_700_000_000_000_000_000 + t_ns as i64,
+            frame_id: Arc::from("imu_link"),
+            payload: Payload::Raw(Arc::from(vec![7u8; 1000])),
+        }
+    }
+
+    #[test]
+    fn split_policy_numbers_files_without_a_gap() {
+        let dir = tempfile::tempdir().unwrap();
+        let opts = WriterOptions { split: SplitPolicy { max_bytes: None, max_seconds: Some(2.0) }, ..Default::default() };
+        let mut w = DeviceWriter::create(dir.path(), "imu", opts, Vec::new(), Vec::new()).unwrap();
+        // 7 s of a 100 Hz stream: files of 2 s of log time each.
+        for k in 0..700u64 {
+            w.write(&sample(k, k * 10_000_000)).unwrap();
+        }
+        let summary = w.finish().unwrap();
+        assert_eq!(summary.files, ["imu-0000.mcap", "imu-0001.mcap", "imu-0002.mcap", "imu-0003.mcap"]);
+        assert!(!dir.path().join("imu.mcap").exists());
+        // Every message is in exactly one file, in order, and every file is finished.
+        let mut seqs = Vec::new();
+        for f in &summary.files {
+            let data = std::fs::read(dir.path().join(f)).unwrap();
+            assert!(mcap::Summary::read(&data).unwrap().is_some(), "{f} finished");
+            seqs.extend(mcap::MessageStream::new(&data).unwrap().map(|m| m.unwrap()).filter(|m| m.channel.topic == "/imu/raw").map(|m| m.sequence));
+        }
+        assert_eq!(seqs, (0..700u32).collect::<Vec<_>>());
+        assert_eq!(summary.streams["/imu/raw"].source_drops, 0);
+    }
+
+    #[test]
+    fn size_policy_splits_and_sequence_gaps_count_as_source_drops() {
+        let dir = tempfile::tempdir().unwrap();
+        let opts = WriterOptions { split: SplitPolicy { max_bytes: Some(100_000), max_seconds: None }, ..Default::default() };
+        let mut w = DeviceWriter::create(dir.path(), "gnss", opts, Vec::new(), Vec::new()).unwrap();
+        for k in (0..400u64).filter(|k| k % 100 != 50) {
+            w.write(&sample(k, k * 1_000_000)).unwrap();
+        }
+        let summary = w.finish().unwrap();
+        assert!(summary.files.len() >= 4, "{:?}", summary.files);
+        assert_eq!(summary.streams["/imu/raw"].source_drops, 4);
+    }
+}
