@@ -65,7 +65,7 @@ fn spawn_base_feed(frames: Vec<Vec<u8>>, corrupt_at: usize, corrupted: Arc<Mutex
             s.set_nonblocking(false).unwrap();
             while !stop.load(Ordering::Relaxed) {
                 let mut f = frames[i % frames.len()].clone();
-                if sent >= corrupt_at && (sent - corrupt_at) % 200 == 0 {
+                if sent >= corrupt_at && (sent - corrupt_at).is_multiple_of(200) {
                     f[5] ^= 0x10;
                     corrupted.lock().unwrap().push(f.clone());
                 }

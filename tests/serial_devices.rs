@@ -169,7 +169,7 @@ fn world(seconds: f64) -> Arc<SimWorld> {
 /// `topic`, device times of `topic`).
 fn read_for(p: &mut dyn Producer, seconds: f64, topic: &str) -> (BTreeMap<String, usize>, Vec<u64>, Vec<i64>) {
     // `Silent` is what the daemon counts and reads on after; anything else fails the test.
-    let mut next = |p: &mut dyn Producer| match p.next() {
+    let next = |p: &mut dyn Producer| match p.next() {
         Ok(v) => v,
         Err(sensorbox::daemon::device::DeviceError::Silent { .. }) => Vec::new(),
         Err(e) => panic!("{e}"),

@@ -42,7 +42,7 @@ struct Bits {
 impl Bits {
     fn put(&mut self, value: u64, n: usize) {
         for i in (0..n).rev() {
-            if self.len % 8 == 0 {
+            if self.len.is_multiple_of(8) {
                 self.out.push(0);
             }
             if (value >> i) & 1 == 1 {

@@ -195,7 +195,7 @@ pub fn simulate_imu(
                 linear_acceleration_cov: acc_cov,
             }),
         });
-        if k % mag_every == 0 {
+        if k.is_multiple_of(mag_every) {
             let field = q_w_imu.conj().rotate(b_enu) + hard_iron + white3(rng, mag_sigma);
             out.mag.push(SimMeasurement {
                 true_t: t,

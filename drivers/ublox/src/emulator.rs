@@ -597,7 +597,7 @@ impl<P: Read + Write> Emulator<P> {
                     }
                     id::CFG_VALGET => {
                         self.stat(|s| s.valget += 1);
-                        let keys: Option<Vec<u32>> = (p.len() >= 4 && p[0] == 0 && (p.len() - 4) % 4 == 0)
+                        let keys: Option<Vec<u32>> = (p.len() >= 4 && p[0] == 0 && (p.len() - 4).is_multiple_of(4))
                             .then(|| p[4..].chunks(4).map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect());
                         let values: Option<Vec<CfgItem>> = keys.and_then(|ks| {
                             ks.iter()
@@ -624,7 +624,7 @@ impl<P: Read + Write> Emulator<P> {
                     }
                     id::CFG_VALDEL => {
                         self.stat(|s| s.valdel += 1);
-                        let ok = p.len() >= 4 && p[0] == 0 && (p.len() - 4) % 4 == 0;
+                        let ok = p.len() >= 4 && p[0] == 0 && (p.len() - 4).is_multiple_of(4);
                         self.ack(id::CFG_VALDEL, ok)?;
                     }
                     id::MON_VER if p.is_empty() => {
@@ -728,7 +728,7 @@ impl<P: Read + Write> Emulator<P> {
     fn emit_epoch(&mut self, e: &EmulatedEpoch) -> io::Result<()> {
         let itow = itow_ms(e.utc_ns, self.config.leap_seconds);
         let n = self.index;
-        let due = |rate: u64| rate > 0 && n % rate == 0;
+        let due = |rate: u64| rate > 0 && n.is_multiple_of(rate);
         let ubx_on = self.protocol_on(keys::USBOUTPROT_UBX);
         let uptime = self.start.elapsed().as_millis() as u32;
         if ubx_on {

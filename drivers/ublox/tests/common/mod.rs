@@ -52,9 +52,8 @@ pub fn replay_through_pty(bytes: &[u8], seed: u64) -> (Vec<ReceiverEvent>, Recei
     let mut last_progress = Instant::now();
     while rx.stream_stats().bytes_in < bytes.len() as u64 {
         let before = rx.stream_stats().bytes_in;
-        match rx.next_event().expect("read from pty") {
-            Some(e) => events.push(e),
-            None => {}
+        if let Some(e) = rx.next_event().expect("read from pty") {
+            events.push(e);
         }
         if rx.stream_stats().bytes_in != before {
             last_progress = Instant::now();
