@@ -40,6 +40,9 @@ pub struct Daemon {
     pub devices: Vec<Arc<DeviceRuntime>>,
     pub events: Arc<Events>,
     active: Mutex<Option<Active>>,
+    /// The session whose files are being finished: it is still "the recording" for status and
+    /// for a new start, until every file is closed.
+    stopping: Mutex<Option<Value>>,
     pub started: Instant,
 }
 
@@ -100,6 +103,7 @@ impl Daemon {
             devices,
             events,
             active: Mutex::new(None),
+            stopping: Mutex::new(None),
             started: Instant::now(),
         });
         daemon.recover_unfinished();
@@ -146,6 +150,9 @@ impl Daemon {
         let mut active = self.active.lock().unwrap();
         if let Some(a) = active.as_ref() {
             return Err(CommandError(format!("already recording session {} (stop it first)", a.recording.manifest.session.id)));
+        }
+        if let Some(s) = self.stopping.lock().unwrap().as_ref() {
+            return Err(CommandError(format!("session {} is still being finished; start again in a moment", s["session"])));
         }
         let reserve = (self.config.recording.disk_reserve_gb * 1e9) as u64;
         match free_bytes(&self.data_root) {
@@ -209,9 +216,30 @@ impl Daemon {
     }
 
     pub fn stop_recording(&self, why: &str) -> Result<Value, CommandError> {
-        let Some(mut a) = self.active.lock().unwrap().take() else {
-            return Err(CommandError("not recording".into()));
+        let a = {
+            let mut active = self.active.lock().unwrap();
+            let Some(a) = active.take() else {
+                return Err(CommandError("not recording".into()));
+            };
+            *self.stopping.lock().unwrap() = Some(Self::recording_json(&a, "stopping"));
+            a
         };
+        let result = self.finish_recording(a, why);
+        *self.stopping.lock().unwrap() = None;
+        result
+    }
+
+    fn recording_json(a: &Active, state: &str) -> Value {
+        json!({
+            "session": a.recording.manifest.session.id,
+            "dir": a.recording.dir,
+            "since_utc": a.recording.manifest.session.start_utc,
+            "elapsed_s": (a.started.elapsed().as_secs_f64() * 10.0).round() / 10.0,
+            "state": state,
+        })
+    }
+
+    fn finish_recording(&self, mut a: Active, why: &str) -> Result<Value, CommandError> {
         let mut all_ok = true;
         let mut failures = Vec::new();
         for (i, d) in self.devices.iter().enumerate() {
@@ -289,14 +317,7 @@ impl Daemon {
 
     pub fn status(&self) -> Value {
         let active = self.active.lock().unwrap();
-        let recording = active.as_ref().map(|a| {
-            json!({
-                "session": a.recording.manifest.session.id,
-                "dir": a.recording.dir,
-                "since_utc": a.recording.manifest.session.start_utc,
-                "elapsed_s": (a.started.elapsed().as_secs_f64() * 10.0).round() / 10.0,
-            })
-        });
+        let recording = active.as_ref().map(|a| Self::recording_json(a, "recording")).or_else(|| self.stopping.lock().unwrap().clone());
         drop(active);
         let free = free_bytes(&self.data_root);
         json!({
