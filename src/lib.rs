@@ -16,3 +16,4 @@ pub mod daemon;
 pub mod ctl;
 pub mod devices;
 pub mod decode;
+pub mod reader;
