@@ -2,5 +2,6 @@
 //! without the daemon: resynchronisation and export, pose fusion, mapping. It reads sessions
 //! through [`session::SessionReader`] and shares trajectories through [`trajectory`].
 
+pub mod camera;
 pub mod session;
 pub mod trajectory;
