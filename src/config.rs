@@ -21,6 +21,8 @@ pub struct BoxConfig {
     #[serde(default)]
     pub control: ControlConfig,
     #[serde(default)]
+    pub console: ConsoleConfig,
+    #[serde(default)]
     pub recording: RecordingConfig,
     #[serde(default)]
     pub sim: SimConfig,
@@ -43,6 +45,93 @@ pub struct ControlConfig {
 impl Default for ControlConfig {
     fn default() -> Self {
         ControlConfig { socket: PathBuf::from("/run/sensorbox/control.sock") }
+    }
+}
+
+/// `[console]`: the web console (and, with the `foxglove` cargo feature, the Foxglove
+/// WebSocket server) inside the daemon. See docs/console.md.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct ConsoleConfig {
+    /// Serve the console at all.
+    pub enabled: bool,
+    /// HTTP address, `ip:port`. Beyond loopback (`0.0.0.0:8080`, the box's Wi-Fi address) a
+    /// `token` is required.
+    pub bind: String,
+    /// Secret that control actions (start, stop, split, mark, snapshot) need, sent as
+    /// `Authorization: Bearer <token>`; checked whenever it is set. Manifests show `(redacted)`.
+    #[serde(skip_serializing_if = "Option::is_none", serialize_with = "redacted")]
+    pub token: Option<String>,
+    /// Status, thumbnails, track and the session list without the token.
+    pub open_views: bool,
+    /// Thumbnails per second while a page is open.
+    pub preview_hz: f64,
+    /// Thumbnail width, pixels (height keeps the aspect).
+    pub preview_width: u32,
+    /// Foxglove WebSocket server (`foxglove.websocket.v1`), `ip:port`; empty: off. Only in a
+    /// build with the `foxglove` feature. It only shows, so beyond loopback it needs `open_views`.
+    pub foxglove_bind: String,
+    /// Width and rate of the images it publishes (downsampled; other topics at full rate).
+    pub foxglove_image_width: u32,
+    pub foxglove_image_hz: f64,
+}
+
+impl Default for ConsoleConfig {
+    fn default() -> Self {
+        ConsoleConfig {
+            enabled: true,
+            bind: "127.0.0.1:8080".into(),
+            token: None,
+            open_views: true,
+            preview_hz: 3.0,
+            preview_width: 240,
+            foxglove_bind: "127.0.0.1:8765".into(),
+            foxglove_image_width: 320,
+            foxglove_image_hz: 5.0,
+        }
+    }
+}
+
+impl ConsoleConfig {
+    pub fn bind_addr(&self) -> Result<std::net::SocketAddr, String> {
+        self.bind.parse().map_err(|_| format!("console.bind = {:?}: expected ip:port, e.g. \"127.0.0.1:8080\"", self.bind))
+    }
+
+    pub fn foxglove_addr(&self) -> Result<Option<std::net::SocketAddr>, String> {
+        if self.foxglove_bind.is_empty() {
+            return Ok(None);
+        }
+        self.foxglove_bind.parse().map(Some).map_err(|_| format!("console.foxglove_bind = {:?}: expected ip:port, e.g. \"127.0.0.1:8765\", or \"\" for off", self.foxglove_bind))
+    }
+
+    fn check(&self) -> Result<(), String> {
+        let addr = self.bind_addr()?;
+        if let Some(t) = &self.token {
+            if t.len() < 8 || t.chars().any(|c| c.is_whitespace() || c.is_control()) {
+                return Err("console.token: at least 8 characters, no spaces".into());
+            }
+        }
+        if self.enabled && !addr.ip().is_loopback() && self.token.is_none() {
+            return Err(format!("console.bind = {:?} is reachable beyond this machine: set console.token (control actions need it)", self.bind));
+        }
+        if !(0.2..=15.0).contains(&self.preview_hz) {
+            return Err(format!("console.preview_hz = {}: must be within 0.2..=15", self.preview_hz));
+        }
+        if !(32..=1280).contains(&self.preview_width) {
+            return Err(format!("console.preview_width = {}: must be within 32..=1280", self.preview_width));
+        }
+        if let Some(f) = self.foxglove_addr()? {
+            if !f.ip().is_loopback() && !self.open_views {
+                return Err(format!("console.foxglove_bind = {:?}: the Foxglove protocol carries no token, so beyond loopback it needs open_views = true", self.foxglove_bind));
+            }
+        }
+        if !(32..=1280).contains(&self.foxglove_image_width) {
+            return Err(format!("console.foxglove_image_width = {}: must be within 32..=1280", self.foxglove_image_width));
+        }
+        if !(0.2..=30.0).contains(&self.foxglove_image_hz) {
+            return Err(format!("console.foxglove_image_hz = {}: must be within 0.2..=30", self.foxglove_image_hz));
+        }
+        Ok(())
     }
 }
 
@@ -360,6 +449,7 @@ impl BoxConfig {
                 c.check(&format!("device[{i}].corrections ({:?})", d.name))?;
             }
         }
+        self.console.check()?;
         if self.recording.flush_interval_ms == 0 || self.recording.flush_interval_ms > 1000 {
             return Err(format!(
                 "recording.flush_interval_ms = {}: must be 1..=1000 (a killed writer loses up to this much of a slow stream)",
@@ -446,6 +536,26 @@ mod tests {
         let c = gnss_with("ntrip = { host = \"h\", mountpoint = \"M\", user = \"u\", password = \"secret\" }").unwrap();
         let t = toml::Table::try_from(&c).unwrap().to_string();
         assert!(!t.contains("secret") && t.contains("(redacted)"), "{t}");
+    }
+
+    #[test]
+    fn console_beyond_loopback_needs_a_token() {
+        let parse = |t: &str| BoxConfig::parse(t, Path::new("c.toml")).map_err(|e| e.to_string());
+        let c = parse("").unwrap();
+        assert_eq!((c.console.bind.as_str(), c.console.token.is_none(), c.console.open_views), ("127.0.0.1:8080", true, true));
+        let e = parse("[console]\nbind = \"0.0.0.0:8080\"\n").unwrap_err();
+        assert!(e.contains("console.token"), "{e}");
+        let c = parse("[console]\nbind = \"0.0.0.0:8080\"\ntoken = \"vineyard-7\"\n").unwrap();
+        assert_eq!(c.console.token.as_deref(), Some("vineyard-7"));
+        assert!(parse("[console]\ntoken = \"short\"\n").unwrap_err().contains("8 characters"));
+        assert!(parse("[console]\nbind = \"localhost\"\n").unwrap_err().contains("ip:port"));
+        assert!(parse("[console]\npreview_hz = 100\n").unwrap_err().contains("preview_hz"));
+        assert!(parse("[console]\nfoxglove_bind = \"0.0.0.0:8765\"\nopen_views = false\ntoken = \"vineyard-7\"\n").unwrap_err().contains("open_views"));
+        assert!(parse("[console]\nbnd = \"x\"\n").unwrap_err().contains("bnd"));
+        // The manifest's copy of the config hides the token.
+        let c = parse("[console]\ntoken = \"vineyard-7\"\n").unwrap();
+        let t = toml::Table::try_from(&c).unwrap().to_string();
+        assert!(!t.contains("vineyard-7") && t.contains("(redacted)"), "{t}");
     }
 
     #[test]

@@ -55,6 +55,19 @@ pub fn render(v: &Value) -> String {
             v["device"].as_str().map(|d| format!(" [{d}]")).unwrap_or_default(),
             v["text"].as_str().unwrap_or("")
         ),
+        Some("SESSIONS") => v["sessions"]
+            .as_array()
+            .map(|a| {
+                a.iter()
+                    .map(|s| {
+                        let dur = s["duration_s"].as_f64().map(|d| format!("{d:.1} s")).unwrap_or_else(|| "recording".into());
+                        let state = if s["finished"] == true { "finished" } else if s["recovered"].is_string() { "recovered" } else { "unfinished" };
+                        format!("{:<40} {:>10.1} MB {:>12}  {state}", s["session"].as_str().unwrap_or("?"), s["bytes"].as_f64().unwrap_or(0.0) / 1e6, dur)
+                    })
+                    .collect::<Vec<_>>()
+                    .join("\n")
+            })
+            .unwrap_or_default(),
         Some("DEVICES") => v["devices"]
             .as_array()
             .map(|a| {

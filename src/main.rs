@@ -95,6 +95,8 @@ enum CtlCommand {
     Status,
     /// Models, serials, firmware and streams of the devices.
     Devices,
+    /// The sessions under the data root: size, duration, finished.
+    Sessions,
     /// Start a recording.
     Start {
         #[arg(long, default_value = "session")]
@@ -227,6 +229,7 @@ fn ctl_cmd(socket: &Path, json: bool, command: CtlCommand) -> ExitCode {
     let req = match &command {
         CtlCommand::Status => json!({"cmd": "status"}),
         CtlCommand::Devices => json!({"cmd": "devices"}),
+        CtlCommand::Sessions => json!({"cmd": "sessions"}),
         CtlCommand::Start { name, notes } => json!({"cmd": "start", "name": name, "notes": notes}),
         CtlCommand::Stop => json!({"cmd": "stop"}),
         CtlCommand::Split => json!({"cmd": "split"}),

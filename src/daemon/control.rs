@@ -1,6 +1,6 @@
 //! The control socket: a Unix stream socket speaking newline-delimited JSON.
 //!
-//! Requests: `{"cmd": "status"}`, `devices`, `start` (`name`, `notes`), `stop`, `split`,
+//! Requests: `{"cmd": "status"}`, `devices`, `sessions`, `start` (`name`, `notes`), `stop`, `split`,
 //! `mark` (`text`), `snapshot` (`dir`), `watch`. Every reply is one JSON object with a `class`:
 //! `ACK`, `STATUS`, `DEVICES`, `EVENT` (after `watch`), or `ERROR` with a `message`. Bad input
 //! (malformed JSON, unknown commands, lines over 64 KiB, a client vanishing mid-line) gets an
@@ -19,6 +19,7 @@ use serde_json::{json, Value};
 use tracing::{debug, info, warn};
 
 use super::core::Daemon;
+use crate::session::manifest::Manifest;
 
 pub const MAX_LINE: usize = 64 * 1024;
 
@@ -128,6 +129,7 @@ fn read_line(reader: &mut BufReader<UnixStream>) -> Result<Option<Vec<u8>>, Stri
 fn client(stream: UnixStream, daemon: Arc<Daemon>) {
     let (uid, pid) = peer(&stream);
     info!(uid, pid, "control client connected");
+    let who = format!("unix uid={} pid={}", uid.map_or("?".into(), |u| u.to_string()), pid.map_or("?".into(), |p| p.to_string()));
     let Ok(mut out) = stream.try_clone() else { return };
     let _ = out.set_write_timeout(Some(Duration::from_secs(5)));
     let mut reader = BufReader::new(stream);
@@ -144,37 +146,68 @@ fn client(stream: UnixStream, daemon: Arc<Daemon>) {
         if line.iter().all(u8::is_ascii_whitespace) {
             continue;
         }
-        let req: Value = match serde_json::from_slice(&line) {
-            Ok(v @ Value::Object(_)) => v,
-            Ok(_) => {
-                if !send(&mut out, &error_reply("a request is a JSON object such as {\"cmd\": \"status\"}")) {
+        let reply = match parse_request(&line) {
+            Ok(req) => match execute(&daemon, &req, &who) {
+                Dispatch::Reply(r) => r,
+                Dispatch::Watch => {
+                    watch(&mut out, &daemon);
                     break;
                 }
-                continue;
-            }
-            Err(e) => {
-                if !send(&mut out, &error_reply(format!("malformed JSON: {e}"))) {
-                    break;
-                }
-                continue;
-            }
+            },
+            Err(e) => e,
         };
-        let cmd = req.get("cmd").and_then(Value::as_str).unwrap_or("");
-        debug!(uid, pid, cmd, "control request");
-        if cmd == "watch" {
-            watch(&mut out, &daemon);
-            break;
-        }
-        let reply = handle(&daemon, cmd, &req);
-        if reply["class"] == "ACK" {
-            info!(uid, pid, cmd, "control command done");
-        }
         if !send(&mut out, &reply) {
             break;
         }
     }
     // Drain nothing more; the client is gone or was refused.
     let _ = reader.get_mut().read(&mut [0u8; 0]);
+}
+
+/// What a request turns into: one reply, or (`watch`) a stream of events, which only a
+/// transport that keeps its connection open can carry.
+pub enum Dispatch {
+    Reply(Value),
+    Watch,
+}
+
+/// One request of either transport (a socket line, a console POST body) as a JSON object, or
+/// the `ERROR` reply saying what is wrong with it.
+pub fn parse_request(bytes: &[u8]) -> Result<Value, Value> {
+    if bytes.len() > MAX_LINE {
+        return Err(error_reply(format!("request longer than {} KiB", MAX_LINE / 1024)));
+    }
+    match serde_json::from_slice(bytes) {
+        Ok(v @ Value::Object(_)) => Ok(v),
+        Ok(_) => Err(error_reply("a request is a JSON object such as {\"cmd\": \"status\"}")),
+        Err(e) => Err(error_reply(format!("malformed JSON: {e}"))),
+    }
+}
+
+/// The command of a request ("" when it has none).
+pub fn command_of(req: &Value) -> &str {
+    req.get("cmd").and_then(Value::as_str).unwrap_or("")
+}
+
+/// Commands that only read: the console lets them through without a token when its views are
+/// open (`[console] open_views`); every other command acts on the box.
+pub fn is_read_only(cmd: &str) -> bool {
+    matches!(cmd, "status" | "devices" | "sessions" | "watch")
+}
+
+/// Runs one parsed request: the single dispatch of the Unix socket and the web console. `who`
+/// names the peer in the log (uid/pid, or the HTTP client's address).
+pub fn execute(daemon: &Daemon, req: &Value, who: &str) -> Dispatch {
+    let cmd = command_of(req);
+    debug!(peer = who, cmd, "control request");
+    if cmd == "watch" {
+        return Dispatch::Watch;
+    }
+    let reply = handle(daemon, cmd, req);
+    if reply["class"] == "ACK" {
+        info!(peer = who, cmd, "control command done");
+    }
+    Dispatch::Reply(reply)
 }
 
 fn str_arg<'a>(req: &'a Value, key: &str) -> Option<&'a str> {
@@ -205,9 +238,36 @@ pub fn handle(daemon: &Daemon, cmd: &str, req: &Value) -> Value {
             None => error_reply("mark needs a \"text\""),
         },
         "snapshot" => ack(cmd, daemon.snapshot(str_arg(req, "dir"))),
+        "sessions" => sessions(&daemon.data_root),
         "" => error_reply("no \"cmd\" in the request"),
-        other => error_reply(format!("unknown command {other:?}: status, devices, start, stop, split, mark, snapshot, watch")),
+        other => error_reply(format!("unknown command {other:?}: status, devices, sessions, start, stop, split, mark, snapshot, watch")),
     }
+}
+
+/// `SESSIONS`: every session folder under the data root, newest first, with its size on disk
+/// and duration (a session still recording has no `duration_s` yet).
+pub fn sessions(root: &Path) -> Value {
+    let mut list = Vec::new();
+    for e in std::fs::read_dir(root).into_iter().flatten().flatten() {
+        let dir = e.path();
+        let Ok(m) = Manifest::load(&dir) else { continue };
+        let bytes: u64 = std::fs::read_dir(&dir).into_iter().flatten().flatten().filter_map(|f| f.metadata().ok()).filter(|md| md.is_file()).map(|md| md.len()).sum();
+        let s = &m.session;
+        list.push(json!({
+            "session": s.id,
+            "name": s.name,
+            "dir": dir,
+            "start_utc": s.start_utc,
+            "start_ns": s.start_ns,
+            "duration_s": s.stop_ns.map(|t| (t - s.start_ns) as f64 * 1e-9),
+            "finished": s.finished,
+            "recovered": s.recovered,
+            "bytes": bytes,
+            "events": m.events.len(),
+        }));
+    }
+    list.sort_by_key(|v| std::cmp::Reverse(v["start_ns"].as_i64().unwrap_or(0)));
+    json!({"class": "SESSIONS", "sessions": list})
 }
 
 fn watch(out: &mut UnixStream, daemon: &Daemon) {

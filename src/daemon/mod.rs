@@ -2,6 +2,7 @@
 //! the session lifecycle and the control socket.
 
 pub mod control;
+pub mod console;
 pub mod core;
 pub mod device;
 pub mod events;
@@ -9,3 +10,4 @@ pub mod notify;
 pub mod pipeline;
 pub mod service;
 pub mod simdev;
+pub mod tap;

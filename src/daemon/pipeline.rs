@@ -15,7 +15,8 @@ use tracing::{error, info, warn};
 
 use super::device::{DeviceDescription, DeviceError, LiveStatus, Producer};
 use super::events::Events;
-use crate::sample::{CarrierSolution, GnssFix, HostTime, Image, Odometry, Payload, Sample};
+use super::tap::Tap;
+use crate::sample::{CarrierSolution, FixType, GnssFix, HostTime, Image, Odometry, Payload, Sample};
 use crate::session::ros2::encode::StaticTransform;
 use crate::session::writer::{DeviceSummary, DeviceWriter, StreamDef, WriterError, WriterOptions};
 
@@ -25,6 +26,8 @@ pub type Factory = Box<dyn Fn() -> Result<Box<dyn Producer>, DeviceError> + Send
 #[derive(Debug, Default)]
 pub struct LiveStream {
     pub messages: u64,
+    /// Payload bytes (an estimate of the recorded size, for the disk time left).
+    pub bytes: u64,
     pub source_drops: u64,
     pub last_seq: Option<u64>,
     pub last_mono_ns: u64,
@@ -123,6 +126,8 @@ pub struct DeviceRuntime {
     pub writer_heartbeat: AtomicU64,
     pub tx: Sender<Sample>,
     pub cmd: Sender<WriterCmd>,
+    /// Copies of the samples for live viewers (never blocks, never costs the recording).
+    pub tap: Tap,
 }
 
 impl DeviceRuntime {
@@ -143,6 +148,7 @@ impl DeviceRuntime {
                     "rate_hz": (s.rate_hz(now) * 100.0).round() / 100.0,
                     "last_age_s": if s.last_mono_ns == 0 { Value::Null } else { json!(((now.saturating_sub(s.last_mono_ns)) as f64 * 1e-9 * 1000.0).round() / 1000.0) },
                     "source_drops": s.source_drops,
+                    "bytes": s.bytes,
                 })
             })
             .collect();
@@ -165,6 +171,20 @@ impl DeviceRuntime {
             "writer_lag_max_ms": self.lag_max_ns.load(Ordering::Relaxed) as f64 * 1e-6,
             "rtk": rtk,
             "h_acc_m": latest.fix.as_ref().map(|(_, f)| f.h_acc_m),
+            "fix": latest.fix.as_ref().map(|(_, f)| json!({
+                "type": match f.fix_type {
+                    FixType::NoFix => "none",
+                    FixType::DeadReckoning => "dead-reckoning",
+                    FixType::Fix2D => "2d",
+                    FixType::Fix3D => "3d",
+                    FixType::GnssDeadReckoning => "gnss+dead-reckoning",
+                    FixType::TimeOnly => "time-only",
+                },
+                "satellites": f.num_sv,
+                "lat_deg": f.lat_deg,
+                "lon_deg": f.lon_deg,
+                "height_m": f.height_m,
+            })),
         });
         drop(latest);
         drop(streams);
@@ -197,6 +217,7 @@ pub fn spawn_device(name: &str, kind: &str, factory: Factory, queue: usize, even
         writer_heartbeat: AtomicU64::new(HostTime::now().mono_ns),
         tx,
         cmd: ctx,
+        tap: Tap::default(),
     });
     let w = rt.clone();
     let ev = events.clone();
@@ -263,7 +284,12 @@ fn producer_thread(rt: Arc<DeviceRuntime>, factory: Factory, events: Arc<Events>
 
 /// Live bookkeeping of one sample, then into the writer's queue (never blocking).
 fn accept(rt: &DeviceRuntime, s: Sample, events: &Events) {
-    let gap = rt.streams.lock().unwrap().entry(s.stream.to_string()).or_default().record(s.seq, s.host_time.mono_ns);
+    let gap = {
+        let mut streams = rt.streams.lock().unwrap();
+        let live = streams.entry(s.stream.to_string()).or_default();
+        live.bytes += payload_bytes(&s.payload);
+        live.record(s.seq, s.host_time.mono_ns)
+    };
     if gap > 0 {
         events.publish_drops(&rt.name, s.stream.as_str(), gap, "source");
     }
@@ -275,6 +301,7 @@ fn accept(rt: &DeviceRuntime, s: Sample, events: &Events) {
         Payload::Fix(f) => rt.latest.lock().unwrap().fix = Some((s.stamp_ns, f.clone())),
         _ => {}
     }
+    rt.tap.offer(&s);
     match rt.tx.try_send(s) {
         Ok(()) => {
             rt.queue_max.fetch_max(rt.tx.len(), Ordering::Relaxed);
@@ -286,6 +313,20 @@ fn accept(rt: &DeviceRuntime, s: Sample, events: &Events) {
             }
         }
         Err(TrySendError::Disconnected(_)) => {}
+    }
+}
+
+/// About the CDR size of a payload: exact for images and raw bytes (nearly all of the data),
+/// the fixed message sizes for the rest.
+fn payload_bytes(p: &Payload) -> u64 {
+    match p {
+        Payload::Image(img) => img.data.len() as u64 + 64,
+        Payload::Raw(b) => b.len() as u64 + 12,
+        Payload::Imu(_) => 330,
+        Payload::Odometry(_) => 730,
+        Payload::Twist(_) => 370,
+        Payload::CameraInfo(_) => 400,
+        Payload::Fix(_) | Payload::MagneticField(_) | Payload::Diagnostic(_) => 140,
     }
 }
 

@@ -6,6 +6,7 @@ use std::time::{Duration, Instant};
 
 use tracing::{error, info};
 
+use super::console;
 use super::control;
 use super::core::Daemon;
 use super::notify;
@@ -43,6 +44,7 @@ pub fn run(config_path: Option<&Path>, socket: Option<PathBuf>, data_root: Optio
     };
     let d = daemon.clone();
     std::thread::Builder::new().name("control".into()).spawn(move || control::serve(listener, d)).expect("spawn control");
+    start_viewers(&daemon);
 
     // READY once every device has opened (or failed to): "devices are open".
     let t0 = Instant::now();
@@ -68,6 +70,34 @@ pub fn run(config_path: Option<&Path>, socket: Option<PathBuf>, data_root: Optio
     let _ = std::fs::remove_file(&socket);
     info!("sensorbox daemon stopped");
     code
+}
+
+/// The web console and (feature `foxglove`) the Foxglove server. Either failing to bind is
+/// logged and the daemon records without it: a viewer is never a reason not to record.
+fn start_viewers(daemon: &Arc<Daemon>) {
+    let c = &daemon.config.console;
+    if c.enabled {
+        match c.bind_addr().map_err(|e| e.to_string()).and_then(|a| console::bind(a).map_err(|e| e.to_string())) {
+            Ok(listener) => {
+                let addr = listener.local_addr().map(|a| a.to_string()).unwrap_or_default();
+                info!(addr, token = c.token.is_some(), open_views = c.open_views, "web console at http://{addr}/");
+                let d = daemon.clone();
+                std::thread::Builder::new().name("console".into()).spawn(move || console::serve(listener, d)).expect("spawn console");
+            }
+            Err(e) => error!("{e}; the daemon runs without its web console"),
+        }
+    }
+    match c.foxglove_addr() {
+        Ok(None) => {}
+        #[cfg(feature = "foxglove")]
+        Ok(Some(addr)) => match super::foxglove::start(addr, daemon.clone()) {
+            Ok(bound) => info!(addr = %bound, "Foxglove WebSocket server at ws://{bound}/ (foxglove.websocket.v1)"),
+            Err(e) => error!("{e}; the daemon runs without its Foxglove server"),
+        },
+        #[cfg(not(feature = "foxglove"))]
+        Ok(Some(addr)) => tracing::debug!(%addr, "console.foxglove_bind is set, but this build has no `foxglove` feature: no Foxglove server"),
+        Err(e) => error!("{e}"),
+    }
 }
 
 fn main_loop(daemon: &Arc<Daemon>) {
