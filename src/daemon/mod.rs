@@ -6,6 +6,8 @@ pub mod console;
 pub mod core;
 pub mod device;
 pub mod events;
+#[cfg(feature = "foxglove")]
+pub mod foxglove;
 pub mod notify;
 pub mod pipeline;
 pub mod service;

@@ -236,75 +236,76 @@ fn turbo(t: f64) -> [u8; 3] {
 const DEPTH_NEAR_M: f64 = 0.3;
 const DEPTH_FAR_M: f64 = 8.0;
 
-/// Downsamples by the integer factor that brings the width to at most `max_width` (box
-/// average for colour, the nearest valid depth of each box for depth, colourised). `None` for
+/// The integer factor that brings `width` to at most `max_width`.
+pub fn downsample_factor(width: u32, max_width: u32) -> u32 {
+    width.div_ceil(max_width.max(1)).max(1)
+}
+
+/// Downsamples by the integer factor that brings the width to at most `max_width`, in the
+/// image's own format: box average for colour and IR, the nearest valid depth of each box for
+/// depth (averaging would invent depths between a leaf and the ground behind it). `None` for
 /// an image whose buffer does not match its size.
-pub fn thumbnail_rgb(img: &Image, max_width: u32, depth_scale: f64) -> Option<(u32, u32, Vec<u8>)> {
+pub fn downsample(img: &Image, max_width: u32) -> Option<Image> {
     let bpp = img.format.bytes_per_pixel();
     if img.width == 0 || img.height == 0 || (img.step as u64) < img.width as u64 * bpp as u64 || (img.data.len() as u64) < img.step as u64 * img.height as u64 {
         return None;
     }
-    let f = img.width.div_ceil(max_width.max(1)).max(1);
+    let f = downsample_factor(img.width, max_width);
     let (w, h) = (img.width / f, img.height / f);
     if w == 0 || h == 0 {
         return None;
     }
-    let lut: Vec<[u8; 3]> = (0..256).map(|i| turbo(i as f64 / 255.0)).collect();
-    let mut out = Vec::with_capacity((w * h * 3) as usize);
+    let channels = match img.format {
+        PixelFormat::Rgb8 => 3,
+        _ => 1,
+    };
+    let mut out = Vec::with_capacity((w * h * bpp) as usize);
     for ty in 0..h {
         for tx in 0..w {
-            match img.format {
-                PixelFormat::Rgb8 => {
-                    let mut sum = [0u32; 3];
-                    for y in ty * f..(ty + 1) * f {
-                        let row = (y * img.step) as usize;
-                        for x in tx * f..(tx + 1) * f {
-                            let i = row + (x * 3) as usize;
-                            for c in 0..3 {
-                                sum[c] += img.data[i + c] as u32;
-                            }
-                        }
-                    }
-                    let n = f * f;
-                    out.extend(sum.map(|s| (s / n) as u8));
-                }
-                PixelFormat::Z16 => {
-                    let mut nearest = u16::MAX;
-                    for y in ty * f..(ty + 1) * f {
-                        let row = (y * img.step) as usize;
-                        for x in tx * f..(tx + 1) * f {
-                            let i = row + (x * 2) as usize;
-                            let z = u16::from_le_bytes([img.data[i], img.data[i + 1]]);
-                            if z != 0 && z < nearest {
-                                nearest = z;
-                            }
-                        }
-                    }
-                    if nearest == u16::MAX {
-                        out.extend([0, 0, 0]);
-                    } else {
-                        let m = nearest as f64 * depth_scale;
-                        let t = (m - DEPTH_NEAR_M) / (DEPTH_FAR_M - DEPTH_NEAR_M);
-                        out.extend(lut[(t.clamp(0.0, 1.0) * 255.0).round() as usize]);
+            let pixels = (ty * f..(ty + 1) * f).flat_map(|y| (tx * f..(tx + 1) * f).map(move |x| (y * img.step + x * bpp) as usize));
+            if img.format == PixelFormat::Z16 {
+                let nearest = pixels.map(|i| u16::from_le_bytes([img.data[i], img.data[i + 1]])).filter(|&z| z != 0).min().unwrap_or(0);
+                out.extend(nearest.to_le_bytes());
+            } else {
+                let mut sum = [0u32; 3];
+                for i in pixels {
+                    for (c, s) in sum.iter_mut().enumerate().take(channels) {
+                        *s += img.data[i + c] as u32;
                     }
                 }
-                PixelFormat::Y8 => {
-                    let mut sum = 0u32;
-                    for y in ty * f..(ty + 1) * f {
-                        for x in tx * f..(tx + 1) * f {
-                            sum += img.data[(y * img.step + x) as usize] as u32;
-                        }
-                    }
-                    let v = (sum / (f * f)) as u8;
-                    out.extend([v, v, v]);
-                }
-                // Formats a camera may add later have no thumbnail yet.
-                #[allow(unreachable_patterns)]
-                _ => return None,
+                out.extend(sum[..channels].iter().map(|s| (s / (f * f)) as u8));
             }
         }
     }
-    Some((w, h, out))
+    Some(Image { width: w, height: h, format: img.format, step: w * bpp, data: Arc::from(out) })
+}
+
+/// A downsampled image as RGB for a thumbnail: depth colourised (0 = no depth is black), IR
+/// as grey.
+pub fn thumbnail_rgb(img: &Image, max_width: u32, depth_scale: f64) -> Option<(u32, u32, Vec<u8>)> {
+    let small = downsample(img, max_width)?;
+    let rgb = match small.format {
+        PixelFormat::Rgb8 => small.data.to_vec(),
+        PixelFormat::Y8 => small.data.iter().flat_map(|&v| [v, v, v]).collect(),
+        PixelFormat::Z16 => {
+            let lut: Vec<[u8; 3]> = (0..256).map(|i| turbo(i as f64 / 255.0)).collect();
+            small
+                .data
+                .chunks_exact(2)
+                .flat_map(|c| match u16::from_le_bytes([c[0], c[1]]) {
+                    0 => [0, 0, 0],
+                    z => {
+                        let t = (z as f64 * depth_scale - DEPTH_NEAR_M) / (DEPTH_FAR_M - DEPTH_NEAR_M);
+                        lut[(t.clamp(0.0, 1.0) * 255.0).round() as usize]
+                    }
+                })
+                .collect()
+        }
+        // Formats a camera may add later have no thumbnail yet.
+        #[allow(unreachable_patterns)]
+        _ => return None,
+    };
+    Some((small.width, small.height, rgb))
 }
 
 pub fn encode_png_rgb(w: u32, h: u32, rgb: &[u8]) -> Result<Vec<u8>, png::EncodingError> {
