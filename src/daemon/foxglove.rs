@@ -30,6 +30,7 @@ use serde_json::{json, Value};
 use tracing::{debug, info, warn};
 use tungstenite::{Message, WebSocket};
 
+use super::console::lower_thread_priority;
 use super::console::preview::{downsample, downsample_factor};
 use super::core::Daemon;
 use super::tap::TapSubscriber;
@@ -134,15 +135,22 @@ pub fn start(addr: SocketAddr, daemon: Arc<Daemon>) -> Result<SocketAddr, Foxglo
     });
     hub.refresh_channels();
     let h = hub.clone();
-    std::thread::Builder::new().name("foxglove-hub".into()).spawn(move || h.run()).expect("spawn foxglove hub");
+    std::thread::Builder::new().name("foxglove-hub".into()).spawn(move || {
+        lower_thread_priority();
+        h.run()
+    }).expect("spawn foxglove hub");
     std::thread::Builder::new()
         .name("foxglove".into())
         .spawn(move || {
+            lower_thread_priority();
             for conn in listener.incoming() {
                 match conn {
                     Ok(stream) => {
                         let h = hub.clone();
-                        let _ = std::thread::Builder::new().name("foxglove-client".into()).spawn(move || h.client(stream));
+                        let _ = std::thread::Builder::new().name("foxglove-client".into()).spawn(move || {
+                            lower_thread_priority();
+                            h.client(stream)
+                        });
                     }
                     Err(e) => warn!("Foxglove accept failed: {e}"),
                 }

@@ -16,7 +16,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use serde_json::{json, Value};
-use tracing::{debug, info, warn};
+use tracing::{debug, warn};
 
 use super::control::{self, Dispatch};
 use super::core::Daemon;
@@ -31,6 +31,16 @@ const STYLE_CSS: &str = include_str!("assets/style.css");
 const MAX_CONNECTIONS: usize = 48;
 /// An idle keep-alive connection is closed after this long.
 const IDLE: Duration = Duration::from_secs(20);
+
+/// Niceness of every viewer thread (console, preview, Foxglove): on a busy box the scheduler
+/// serves the devices and writers first, and a viewer gets late frames instead.
+pub const VIEWER_NICE: i32 = 10;
+
+/// Lowers the calling thread's priority to `VIEWER_NICE`.
+pub fn lower_thread_priority() {
+    // SAFETY: setpriority on this thread's own id; failure only leaves the default.
+    unsafe { libc::setpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t, VIEWER_NICE) };
+}
 
 #[derive(Debug, thiserror::Error)]
 #[error("web console {addr}: {source}")]
@@ -55,6 +65,7 @@ pub fn serve(listener: TcpListener, daemon: Arc<Daemon>) {
     let preview = Preview::new(daemon.clone());
     preview.spawn();
     let console = Arc::new(Console { daemon, preview, connections: AtomicUsize::new(0) });
+    lower_thread_priority();
     for conn in listener.incoming() {
         match conn {
             Ok(stream) => {
@@ -67,6 +78,7 @@ pub fn serve(listener: TcpListener, daemon: Arc<Daemon>) {
                     continue;
                 }
                 let spawned = std::thread::Builder::new().name("console-http".into()).spawn(move || {
+                    lower_thread_priority();
                     c.connection(stream);
                     c.connections.fetch_sub(1, Ordering::SeqCst);
                 });
@@ -195,17 +207,12 @@ impl Console {
             Err(e) => return Reply::json(400, &e),
         };
         let cmd = control::command_of(&request).to_string();
-        if let Err((status, m)) = self.authorize(req, control::is_read_only(&cmd), peer, &format!("command {cmd:?}")) {
+        if let Err((status, m)) = self.authorize(req, control::is_read_only(&cmd), peer, &format!("{cmd:?}")) {
             return Reply::json(status, &json!({"class": "ERROR", "cmd": cmd, "message": m}));
         }
         let who = format!("console {peer}");
         match control::execute(&self.daemon, &request, &who) {
-            Dispatch::Reply(r) => {
-                if !control::is_read_only(&cmd) {
-                    info!(peer, cmd, class = r["class"].as_str().unwrap_or("?"), "console command");
-                }
-                Reply::json(200, &r)
-            }
+            Dispatch::Reply(r) => Reply::json(200, &r),
             Dispatch::Watch => Reply::json(400, &json!({"class": "ERROR", "cmd": "watch", "message": "watch streams events and needs a connection that stays open: use the control socket (sensorbox ctl watch)"})),
         }
     }

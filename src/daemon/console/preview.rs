@@ -106,8 +106,7 @@ impl Preview {
             .name("console-preview".into())
             .spawn(move || {
                 // Below the recording's threads: a busy host makes thumbnails late, not samples.
-                // SAFETY: setpriority on this thread's own id; failure only leaves the default.
-                unsafe { libc::setpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t, 10) };
+                super::lower_thread_priority();
                 let mut last_track = 0u64;
                 loop {
                     let now = HostTime::now().mono_ns;
