@@ -12,6 +12,10 @@ missing=()
 command -v str2str >/dev/null 2>&1 || missing+=(rtklib)
 command -v python3 >/dev/null 2>&1 || missing+=(python3)
 python3 -c 'import venv, ensurepip' >/dev/null 2>&1 || missing+=(python3-venv)
+# The web console's browser test: Debian's chromium, driven by playwright-core on node.
+[ -x /usr/bin/chromium ] || missing+=(chromium)
+command -v node >/dev/null 2>&1 || missing+=(nodejs)
+command -v npm >/dev/null 2>&1 || missing+=(npm)
 if [ ${#missing[@]} -gt 0 ]; then
   echo "installing Debian packages: ${missing[*]}"
   as_root apt-get update -qq
@@ -23,9 +27,12 @@ fi
 venv=target/test-venv
 if [ ! -x "$venv/bin/python3" ]; then python3 -m venv "$venv"; fi
 "$venv/bin/python3" -m pip install --quiet --disable-pip-version-check \
-  mcap==1.6.0 mcap-ros2-support==0.6.0 rosbags==0.11.9
+  mcap==1.6.0 mcap-ros2-support==0.6.0 rosbags==0.11.9 websockets==15.0.1
+# playwright-core only (no browser download: it drives /usr/bin/chromium), from the lock file.
+[ -d tests/browser/node_modules/playwright-core ] || (cd tests/browser && npm ci --no-audit --no-fund --quiet)
 export PATH="$PWD/$venv/bin:$PATH"
 
 # Under CI a missing checker is a failure, not a skip.
 export CI="${CI:-}"
-cargo test --workspace --locked "$@"
+# The Foxglove server (feature `foxglove`) is tested in the same build.
+cargo test --workspace --locked --features sensorbox/foxglove "$@"
