@@ -59,8 +59,10 @@ fn start_daemon() -> TestDaemon {
     let (console, foxglove) = (format!("127.0.0.1:{}", free_port()), format!("127.0.0.1:{}", free_port()));
     let base = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/sim.toml")).unwrap();
     let base = base.replace("frame_drop_probability = 0.002", "frame_drop_probability = 0.0").replace("disk_reserve_gb = 1.0", "disk_reserve_gb = 0.1");
-    let console_table = format!("[console]\nbind = \"{console}\"\ntoken = \"{TOKEN}\"\nfoxglove_bind = \"{foxglove}\"\n\n");
-    let cfg_text = base.replacen("[recording]", &format!("{console_table}[recording]"), 1);
+    let cfg_text = base
+        .replacen("bind = \"127.0.0.1:8080\"", &format!("bind = \"{console}\"\ntoken = \"{TOKEN}\""), 1)
+        .replacen("foxglove_bind = \"127.0.0.1:8765\"", &format!("foxglove_bind = \"{foxglove}\""), 1);
+    assert!(cfg_text.contains(&console) && cfg_text.contains(&foxglove), "config/sim.toml has the [console] keys this test sets");
     let cfg = tmp.path().join("box.toml");
     std::fs::write(&cfg, cfg_text).unwrap();
     let socket = tmp.path().join("ctl.sock");
