@@ -259,7 +259,7 @@ mod tests {
                     bytes[i] = rng.range(0.0, 256.0) as u8;
                 }
             }
-            let whole = read_request(&mut &bytes[..], &mut Vec::new()).map(|r| r.map(|(q, b)| (q, b)));
+            let whole = read_request(&mut &bytes[..], &mut Vec::new());
             // Same bytes, delivered in random pieces.
             struct Pieces<'a>(&'a [u8], crate::sim::rng::Rng);
             impl Read for Pieces<'_> {

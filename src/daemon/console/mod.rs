@@ -100,6 +100,20 @@ fn same_secret(a: &str, b: &str) -> bool {
 /// Why a request is refused: status and message.
 type Refusal = (u16, String);
 
+/// The access rule: with a token configured, commands that act need it, and views need it
+/// unless `open_views`; without one (loopback only, the config ensures) everything is open.
+fn check_access(c: &crate::config::ConsoleConfig, read_only: bool, presented: Option<&str>, what: &str) -> Result<(), Refusal> {
+    let Some(token) = c.token.as_deref() else { return Ok(()) };
+    if read_only && c.open_views {
+        return Ok(());
+    }
+    match presented {
+        Some(t) if same_secret(t, token) => Ok(()),
+        Some(_) => Err((403, format!("{what}: wrong token (refused and logged); use the token of [console] token in the daemon's config"))),
+        None => Err((401, format!("{what} needs the console token ([console] token in the daemon's config), sent as Authorization: Bearer <token>"))),
+    }
+}
+
 struct Reply {
     status: u16,
     content_type: &'static str,
@@ -146,24 +160,13 @@ impl Console {
         }
     }
 
-    /// Checks the token for a command (`read_only`: a view) per the config.
+    /// Checks the token for a command (`read_only`: a view) per the config; logs a refusal.
     fn authorize(&self, req: &Request, read_only: bool, peer: &str, what: &str) -> Result<(), Refusal> {
-        let c = &self.daemon.config.console;
-        let Some(token) = c.token.as_deref() else { return Ok(()) };
-        if read_only && c.open_views {
-            return Ok(());
+        let r = check_access(&self.daemon.config.console, read_only, req.bearer(), what);
+        if let Err((status, _)) = &r {
+            warn!(peer, what, "console: refused, {}", if *status == 401 { "no token" } else { "wrong token" });
         }
-        match req.bearer() {
-            Some(t) if same_secret(t, token) => Ok(()),
-            Some(_) => {
-                warn!(peer, what, "console: refused, wrong token");
-                Err((403, format!("{what}: wrong token (refused and logged); use the token of [console] token in the daemon's config")))
-            }
-            None => {
-                warn!(peer, what, "console: refused, no token");
-                Err((401, format!("{what} needs the console token ([console] token in the daemon's config), sent as Authorization: Bearer <token>")))
-            }
-        }
+        r
     }
 
     fn route(&self, req: &Request, body: &[u8], peer: &str) -> Reply {
@@ -228,6 +231,23 @@ mod tests {
         assert!(!same_secret("vineyard-7", "vineyard-8"));
         assert!(!same_secret("vineyard-7", "vineyard-77"));
         assert!(!same_secret("", "x"));
+    }
+
+    #[test]
+    fn access_rules_follow_the_config() {
+        let mut c = crate::config::ConsoleConfig::default();
+        // No token (loopback): everything open.
+        assert!(check_access(&c, false, None, "start").is_ok());
+        c.token = Some("vineyard-7".into());
+        assert_eq!(check_access(&c, false, None, "start").unwrap_err().0, 401);
+        assert_eq!(check_access(&c, false, Some("vineyard-8"), "start").unwrap_err().0, 403);
+        assert!(check_access(&c, false, Some("vineyard-7"), "start").is_ok());
+        // Views: open by default, closed with open_views = false.
+        assert!(check_access(&c, true, None, "status").is_ok());
+        c.open_views = false;
+        assert_eq!(check_access(&c, true, None, "status").unwrap_err().0, 401);
+        assert_eq!(check_access(&c, true, Some("x"), "status").unwrap_err().0, 403);
+        assert!(check_access(&c, true, Some("vineyard-7"), "status").is_ok());
     }
 
     #[test]
