@@ -250,7 +250,8 @@ fn chromium_drives_the_console() {
     }
     let _g = serial();
     let d = start_daemon();
-    let out = Command::new("node").arg("console.mjs").arg(format!("http://{}/", d.console)).arg(TOKEN).env("CHROMIUM", &chromium).current_dir(browser_dir()).output().unwrap();
+    // The browser is the operator's phone: on this machine it runs at the lowest priority.
+    let out = Command::new("nice").args(["-n", "19", "node", "console.mjs"]).arg(format!("http://{}/", d.console)).arg(TOKEN).env("CHROMIUM", &chromium).current_dir(browser_dir()).output().unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "browser check failed:\n{stdout}\n{}\ndaemon log:\n{}", String::from_utf8_lossy(&out.stderr), std::fs::read_to_string(&d.log).unwrap_or_default());
     let seen: Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();

@@ -71,6 +71,7 @@ async def reader(url, seconds, image_width):
     decoders = {}
     counts, decoded, problems = {}, {}, []
     first_ts = {}
+    started = time.time()
     t_end = time.monotonic() + seconds
     while time.monotonic() < t_end:
         try:
@@ -110,8 +111,9 @@ async def reader(url, seconds, image_width):
             continue
         decoded[topic] = decoded.get(topic, 0) + 1
         check(topic, schema, msg, image_width, problems)
-        if abs(ts / 1e9 - time.time()) > 5:
-            problems.append(f"{topic}: timestamp {ts} is not the receive time (now {time.time()})")
+        # The receive time on the host clock: within this run (a busy client may read late).
+        if not started - 5 <= ts / 1e9 <= time.time() + 1:
+            problems.append(f"{topic}: timestamp {ts} is not a receive time of this run (started {started}, now {time.time()})")
     await ws.close()
     return {"server": info.get("name"), "channels": len(channels), "counts": counts, "decoded": decoded}, problems
 

@@ -170,7 +170,7 @@ impl Console {
     }
 
     fn route(&self, req: &Request, body: &[u8], peer: &str) -> Reply {
-        let get = req.method == "GET" || req.method == "HEAD";
+        let get = req.method == "GET";
         match (req.method.as_str(), req.path.as_str()) {
             (_, "/" | "/index.html") if get => Reply::asset("text/html; charset=utf-8", INDEX_HTML),
             (_, "/app.js") if get => Reply::asset("text/javascript; charset=utf-8", APP_JS),
