@@ -8,7 +8,7 @@ use std::io::{BufRead, BufReader, Read, Write};
 use std::net::{TcpListener, TcpStream};
 use std::os::unix::net::UnixStream;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
 use serde_json::{json, Value};
@@ -357,7 +357,7 @@ fn foxglove_clients(d: &TestDaemon, seconds: f64) -> Option<std::process::Output
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/foxglove_client.py");
     let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join("target/test-venv/bin/python3");
     let python = if venv.exists() { venv } else { PathBuf::from("python3") };
-    let ok = Command::new(&python).args(["-c", "import websockets, mcap_ros2._dynamic"]).stderr(Stdio::null()).status().is_ok_and(|s| s.success());
+    let ok = Command::new(&python).args(["-c", "import websockets, mcap_ros2._dynamic"]).stderr(std::process::Stdio::null()).status().is_ok_and(|s| s.success());
     if !ok && missing("Python with websockets and mcap-ros2-support") {
         return None;
     }
