@@ -160,6 +160,18 @@ mod tests {
     use super::*;
 
     #[test]
+    fn sessions_show_size_duration_and_state() {
+        let v = serde_json::json!({"class": "SESSIONS", "sessions": [
+            {"session": "20260101-120000-row12", "bytes": 2_500_000_000u64, "duration_s": 61.25, "finished": true, "recovered": null},
+            {"session": "20260101-110000-row11", "bytes": 1_000_000, "duration_s": null, "finished": false, "recovered": null},
+        ]});
+        let text = render(&v);
+        let lines: Vec<&str> = text.lines().collect();
+        assert!(lines[0].starts_with("20260101-120000-row12") && lines[0].contains("2500.0 MB") && lines[0].contains("61.2 s") && lines[0].ends_with("finished"), "{text}");
+        assert!(lines[1].contains("recording") && lines[1].ends_with("unfinished"), "{text}");
+    }
+
+    #[test]
     fn status_shows_the_correction_link_under_its_device() {
         let v = serde_json::json!({
             "class": "STATUS", "recording": null,
