@@ -55,6 +55,19 @@ pub fn render(v: &Value) -> String {
             v["device"].as_str().map(|d| format!(" [{d}]")).unwrap_or_default(),
             v["text"].as_str().unwrap_or("")
         ),
+        Some("SESSIONS") => v["sessions"]
+            .as_array()
+            .map(|a| {
+                a.iter()
+                    .map(|s| {
+                        let dur = s["duration_s"].as_f64().map(|d| format!("{d:.1} s")).unwrap_or_else(|| "recording".into());
+                        let state = if s["finished"] == true { "finished" } else if s["recovered"].is_string() { "recovered" } else { "unfinished" };
+                        format!("{:<40} {:>10.1} MB {:>12}  {state}", s["session"].as_str().unwrap_or("?"), s["bytes"].as_f64().unwrap_or(0.0) / 1e6, dur)
+                    })
+                    .collect::<Vec<_>>()
+                    .join("\n")
+            })
+            .unwrap_or_default(),
         Some("DEVICES") => v["devices"]
             .as_array()
             .map(|a| {
@@ -145,6 +158,18 @@ fn corrections_line(c: &Value) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sessions_show_size_duration_and_state() {
+        let v = serde_json::json!({"class": "SESSIONS", "sessions": [
+            {"session": "20260101-120000-row12", "bytes": 2_500_000_000u64, "duration_s": 61.25, "finished": true, "recovered": null},
+            {"session": "20260101-110000-row11", "bytes": 1_000_000, "duration_s": null, "finished": false, "recovered": null},
+        ]});
+        let text = render(&v);
+        let lines: Vec<&str> = text.lines().collect();
+        assert!(lines[0].starts_with("20260101-120000-row12") && lines[0].contains("2500.0 MB") && lines[0].contains("61.2 s") && lines[0].ends_with("finished"), "{text}");
+        assert!(lines[1].contains("recording") && lines[1].ends_with("unfinished"), "{text}");
+    }
 
     #[test]
     fn status_shows_the_correction_link_under_its_device() {
