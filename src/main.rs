@@ -76,6 +76,17 @@ enum Command {
         #[command(subcommand)]
         command: CtlCommand,
     },
+    /// Pose fusion (EIF of IMU, RTK-GPS, T265): writes SESSION/eif.mcap and the localization
+    /// report (Table 1 metrics, tracks as TUM/CSV/KML/GeoJSON, plots) into SESSION/fusion.
+    Fuse {
+        session: PathBuf,
+        /// Folder for the report and exchange files (default SESSION/fusion).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Print report.json instead of the table.
+        #[arg(long)]
+        json: bool,
+    },
     /// Run the simulated box through the daemon into a session and show what it recorded.
     Demo {
         #[arg(long, default_value = "out")]
@@ -170,6 +181,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         }
         Command::Ctl { socket, json, command } => Ok(ctl_cmd(&socket, json, command)),
         Command::Decode(args) => sensorbox::decode::run(args),
+        Command::Fuse { session, out, json } => fuse_cmd(&session, out, json),
         Command::Demo { out, duration, profile, seed } => demo(out, duration, profile, seed),
     }
 }
@@ -262,6 +274,18 @@ fn ctl_cmd(socket: &Path, json: bool, command: CtlCommand) -> ExitCode {
     }
 }
 
+fn fuse_cmd(session: &Path, out: Option<PathBuf>, json: bool) -> Result<ExitCode> {
+    let opts = sensorbox::fusion::FuseOptions { out, ..Default::default() };
+    let r = sensorbox::fusion::fuse(session, &opts)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&r.report)?);
+    } else {
+        print!("{}", r.report.table());
+        println!("\nfused trajectory: {}\nreport: {}", r.mcap.display(), r.out_dir.join("report.md").display());
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
 /// The whole system on the simulated box: the daemon is started as a service would be, a
 /// recording is started and stopped through its control socket, and the session is summarised.
 fn demo(out: PathBuf, duration: f64, profile: SimProfile, seed: u64) -> Result<ExitCode> {
@@ -325,5 +349,9 @@ fn demo(out: PathBuf, duration: f64, profile: SimProfile, seed: u64) -> Result<E
     println!("session: {}\n", session.display());
     let report = inspect_path(&session)?;
     print_report(&report, false)?;
+    // The reader stage on what was recorded: pose fusion and its report.
+    let fused = sensorbox::fusion::fuse(&session, &sensorbox::fusion::FuseOptions::default())?;
+    println!("\nlocalization (sensorbox fuse):\n{}", fused.report.table());
+    println!("report: {}", fused.out_dir.join("report.md").display());
     Ok(ExitCode::SUCCESS)
 }

@@ -1,0 +1,191 @@
+//! Pose fusion (paper section 4): the Extended Information Filter over the IMU, RTK-GPS and
+//! T265, the RTK-only and T265-only tracks for comparison, and the localization report of
+//! section 6.1 (Table 1). `sensorbox fuse SESSION` runs [`fuse`]. See `docs/fusion.md`.
+//!
+//! - [`input`]: the session's streams, checked sample by sample (rejections counted).
+//! - [`eif`]: the filter (error state, information-form updates).
+//! - [`tracks`]: the three sources as trajectories of `sb` in `w`.
+//! - [`metrics`], [`report`], [`plot`], [`output`]: judging and writing.
+
+pub mod eif;
+pub mod input;
+pub mod linalg;
+pub mod metrics;
+pub mod output;
+pub mod plot;
+pub mod report;
+pub mod tracks;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use crate::geom::Pose;
+use crate::reader::trajectory::Trajectory;
+
+pub use eif::{EifParams, GnssRegime};
+pub use input::{FusionError, Inputs};
+use report::{Origin, Report, SourceReport, Used};
+use tracks::EifRun;
+
+/// Folder (inside the session) for the report and the exchange files, unless `--out` is given.
+pub const FUSION_DIR: &str = "fusion";
+
+#[derive(Debug, Clone, Default)]
+pub struct FuseOptions {
+    /// Where report and exchange files go (default `SESSION/fusion`).
+    pub out: Option<PathBuf>,
+    pub params: EifParams,
+}
+
+/// Everything a fusion run produced.
+#[derive(Debug)]
+pub struct FusionOutcome {
+    pub report: Report,
+    pub out_dir: PathBuf,
+    pub mcap: PathBuf,
+    pub eif: EifRun,
+    pub rtk: Trajectory,
+    pub t265: Trajectory,
+    /// Ground truth in the fusion's `w`, when the session has it.
+    pub truth: Option<Trajectory>,
+}
+
+/// The fusion on already loaded inputs: filter, comparison tracks, metrics (no files).
+pub struct Computed {
+    pub origin: Option<(crate::geodesy::EnuFrame, i64, GnssRegime)>,
+    pub eif: EifRun,
+    pub rtk: Trajectory,
+    pub t265: Trajectory,
+    pub truth: Option<Trajectory>,
+    pub sources: BTreeMap<String, SourceReport>,
+    pub regimes: Vec<(i64, GnssRegime)>,
+}
+
+pub fn compute(inp: &Inputs, params: &EifParams) -> Computed {
+    let origin = tracks::choose_origin(inp);
+    let enu = origin.as_ref().map(|o| &o.0);
+    let eif = tracks::run_eif(inp, enu, params);
+    let rtk = enu.map(|o| tracks::rtk_only(inp, o)).unwrap_or_default();
+    let start = inp
+        .t265
+        .first()
+        .and_then(|s| eif.traj.interpolate(s.t_ns, 100_000_000))
+        .or(eif.traj.samples.first().map(|s| s.pose))
+        .unwrap_or(Pose::IDENTITY);
+    let t265 = tracks::t265_only(inp, start);
+    let truth = match (&inp.truth, &inp.sim_origin, enu) {
+        (Some(t), Some(sim), Some(ours)) => Some(metrics::truth_in(t, sim, ours)),
+        _ => None,
+    };
+    let regimes: Vec<(i64, GnssRegime)> = inp.fixes.iter().map(|f| (f.t_ns, f.regime)).collect();
+    let regime_at = |t: i64| {
+        let i = regimes.partition_point(|x| x.0 <= t);
+        (i > 0).then(|| regimes[i - 1].1)
+    };
+    let mut sources = BTreeMap::new();
+    for (name, traj) in [("rtk_gps", &rtk), ("t265", &t265), ("eif", &eif.traj)] {
+        let tm = truth.as_ref().map(|g| metrics::truth_metrics(traj, g, &regime_at));
+        sources.insert(name.to_string(), SourceReport::new(traj, tm));
+    }
+    if let (Some(g), Some(r)) = (&truth, sources.get_mut("eif")) {
+        r.nees_position = Some(metrics::position_nees(&eif.traj, g, 10_000_000_000).0);
+    }
+    Computed { origin, eif, rtk, t265, truth, sources, regimes }
+}
+
+/// Reads a session, fuses it, writes `SESSION/eif.mcap` and the report files.
+pub fn fuse(session: &Path, opts: &FuseOptions) -> Result<FusionOutcome, FusionError> {
+    let t_read = Instant::now();
+    let inp = Inputs::load(session)?;
+    let read_s = t_read.elapsed().as_secs_f64();
+    let t_fuse = Instant::now();
+    let c = compute(&inp, &opts.params);
+    let fuse_s = t_fuse.elapsed().as_secs_f64();
+    let enu = c.origin.as_ref().map(|o| &o.0);
+
+    let t_write = Instant::now();
+    let mcap = output::write_mcap(session, &c.eif.traj, &c.eif.twist, enu, &inp.frames)?;
+    let out_dir = opts.out.clone().unwrap_or_else(|| session.join(FUSION_DIR));
+    std::fs::create_dir_all(&out_dir).map_err(|source| FusionError::Io { path: out_dir.clone(), what: "creating the output folder".into(), source })?;
+    for (name, traj) in [("eif", &c.eif.traj), ("rtk_gps", &c.rtk), ("t265", &c.t265)] {
+        if traj.is_empty() {
+            continue;
+        }
+        output::write_file(&out_dir.join(format!("{name}.tum")), output::tum(traj).as_bytes())?;
+        output::write_file(&out_dir.join(format!("{name}.csv")), output::csv(traj, enu).as_bytes())?;
+        if let Some(o) = enu {
+            // KML colours are aabbggrr.
+            let colour = match name {
+                "eif" => "ff2828dc",
+                "rtk_gps" => "ffdc5028",
+                _ => "ff0096f0",
+            };
+            output::write_file(&out_dir.join(format!("{name}.kml")), output::kml(name, colour, traj, o).as_bytes())?;
+            output::write_file(&out_dir.join(format!("{name}.geojson")), output::geojson(name, traj, o).as_bytes())?;
+        }
+    }
+    let t0 = c.eif.stats.start_ns;
+    report::plots(&out_dir, &c.rtk, &c.t265, &c.eif.traj, c.truth.as_ref(), &c.regimes, t0)
+        .map_err(|reason| FusionError::Write { path: out_dir.clone(), reason })?;
+    let write_s = t_write.elapsed().as_secs_f64();
+
+    let report = build_report(session, &inp, &c, &opts.params, [("read", read_s), ("fuse", fuse_s), ("write", write_s)]);
+    let json = serde_json::to_string_pretty(&report).unwrap_or_default();
+    output::write_file(&out_dir.join("report.json"), json.as_bytes())?;
+    output::write_file(&out_dir.join("report.md"), report.markdown().as_bytes())?;
+    tracing::info!(session = %session.display(), out = %out_dir.display(), read_s, fuse_s, write_s, "fusion done");
+    Ok(FusionOutcome { report, out_dir, mcap, eif: c.eif, rtk: c.rtk, t265: c.t265, truth: c.truth })
+}
+
+fn build_report(session: &Path, inp: &Inputs, c: &Computed, params: &EifParams, timing: [(&str, f64); 3]) -> Report {
+    let span = c.eif.traj.span().unwrap_or((0, 0));
+    let mut notes = Vec::new();
+    let used = Used {
+        imu: !inp.imu.is_empty(),
+        imu_orientation: c.eif.stats.imu_orientation.applied > 0,
+        gnss: c.eif.stats.gnss_position.applied > 0,
+        gnss_velocity: c.eif.stats.gnss_velocity.applied > 0,
+        rtk_state: inp.counts.get("gnss_rtk").is_some_and(|x| x.kept > 0),
+        t265: c.eif.stats.t265_displacement.applied > 0,
+        ground_truth: c.truth.is_some(),
+    };
+    if inp.fixes.is_empty() {
+        notes.push("no GNSS fixes: no RTK-GPS track, `w` anchored where the box started, no geodetic outputs".into());
+    }
+    for w in inp.fixes.windows(2) {
+        let gap = (w[1].t_ns - w[0].t_ns) as f64 * 1e-9;
+        if gap > 2.0 {
+            notes.push(format!("no GNSS fix for {gap:.1} s from t = {:.1} s: IMU and T265 carried the estimate", (w[0].t_ns - span.0) as f64 * 1e-9));
+        }
+    }
+    if inp.t265.is_empty() {
+        notes.push("no T265: no T265-only track and no displacement updates".into());
+    }
+    if !used.imu_orientation {
+        notes.push(format!("no IMU orientation: initial orientation from {}", c.eif.stats.initial_orientation_source));
+    }
+    if inp.truth.is_some() && c.truth.is_none() {
+        notes.push("ground truth present but not comparable (no GNSS origin or no simulator origin)".into());
+    }
+    let mut rtk_time_s: BTreeMap<String, f64> = BTreeMap::new();
+    for w in c.regimes.windows(2) {
+        let dt = ((w[1].0 - w[0].0) as f64 * 1e-9).min(1.0);
+        *rtk_time_s.entry(w[0].1.as_str().into()).or_default() += dt;
+    }
+    Report {
+        session: session.display().to_string(),
+        duration_s: (span.1 - span.0) as f64 * 1e-9,
+        enu_origin: c.origin.as_ref().map(|(o, t, r)| Origin { lat_deg: o.lat_deg, lon_deg: o.lon_deg, height_m: o.height_m, t_ns: *t, rtk_state: r.as_str().into() }),
+        sources: c.sources.clone(),
+        used,
+        rejected_total: inp.counts.values().map(|x| x.rejected_total()).sum(),
+        streams: inp.counts.clone(),
+        damaged_files: inp.losses.iter().map(|(p, why)| format!("{}: {why}", p.display())).collect(),
+        eif: c.eif.stats.clone(),
+        rtk_time_s,
+        notes,
+        params: params.clone(),
+        timing_s: timing.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
+    }
+}
