@@ -126,7 +126,9 @@ pub fn run_eif(inp: &Inputs, origin: Option<&EnuFrame>, params: &EifParams) -> E
 
     let mut out = Vec::new();
     let mut twist = Vec::new();
-    let mut last_out = i64::MIN / 4;
+    // Output on a fixed 50 Hz grid of the IMU's time (the first IMU sample at or after each
+    // grid point), so the file's rate is exactly nominal.
+    let mut next_out = t0;
     let mut hold = (first.gyro, first.acc);
     let mut last_ahrs = i64::MIN / 4;
     let mut gated_run = 0u32;
@@ -168,9 +170,9 @@ pub fn run_eif(inp: &Inputs, origin: Option<&EnuFrame>, params: &EifParams) -> E
                         stats.imu_orientation.not_fused += 1;
                     }
                 }
-                if t - last_out >= OUTPUT_PERIOD_NS {
-                    last_out = t;
+                if t >= next_out {
                     emit(&f, &mut out, &mut twist);
+                    next_out += OUTPUT_PERIOD_NS * ((t - next_out) / OUTPUT_PERIOD_NS + 1);
                 }
             }
             Ev::Gnss(i) => {
