@@ -436,8 +436,21 @@ impl Eif {
         if accepted.is_empty() {
             return out;
         }
-        let Some(lp) = linalg::cholesky(&self.cov) else {
-            return out.iter().map(|_| Update::Singular).collect();
+        let lp = match linalg::cholesky(&self.cov) {
+            Some(l) => l,
+            None => {
+                // Rounding can leave a nearly singular covariance indefinite: symmetrise and add
+                // a relative jitter once; if that fails too the update is skipped (counted).
+                linalg::symmetrize(&mut self.cov);
+                let tr: f64 = (0..N).map(|i| self.cov[i][i].abs()).sum::<f64>() / N as f64;
+                for i in 0..N {
+                    self.cov[i][i] += 1e-12 * tr.max(1e-12);
+                }
+                match linalg::cholesky(&self.cov) {
+                    Some(l) => l,
+                    None => return out.iter().map(|_| Update::Singular).collect(),
+                }
+            }
         };
         let mut omega = linalg::chol_inverse(&lp);
         let mut xi: Vecn = [0.0; N];

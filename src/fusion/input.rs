@@ -11,7 +11,10 @@ use serde::Serialize;
 use crate::geodesy::EnuFrame;
 use crate::geom::{Pose, Quat, Vec3};
 use crate::reader::session::{ReaderError, SessionReader};
-use crate::reader::trajectory::Trajectory;
+use crate::reader::trajectory::{Trajectory, TrajectorySample};
+
+/// Ground truth of simulated sessions: `sb` in the simulator's `w`.
+pub const TRUTH_TOPIC: &str = "/ground_truth/odom";
 use crate::session::ros2::decode;
 
 use super::eif::GnssRegime;
@@ -381,10 +384,21 @@ impl Inputs {
         }
 
         // Ground truth (simulated sessions) and the simulator's origin.
-        if s.manifest.streams.contains_key("/ground_truth/odom") {
-            let truth = Trajectory::load_odometry(&s, "/ground_truth/odom")?;
-            if !truth.is_empty() {
-                inp.truth = Some(truth);
+        // (Read from its own device's files only: a session's camera files are large.)
+        if let Some(info) = s.manifest.streams.get(TRUTH_TOPIC) {
+            let mut samples = Vec::new();
+            let losses = s.read_device(&info.device, &[TRUTH_TOPIC], |m| {
+                if let Ok(o) = decode::odometry(m.data) {
+                    if finite3(o.position) && finite_q(o.orientation) {
+                        let pose = Pose::new(o.position, o.orientation.normalized());
+                        samples.push(TrajectorySample { t_ns: o.stamp_ns, pose, velocity: o.linear_velocity, pose_cov: o.pose_cov });
+                    }
+                }
+                Ok(())
+            })?;
+            inp.losses.extend(losses.files);
+            if !samples.is_empty() {
+                inp.truth = Some(Trajectory::from_samples("w", "sb", samples));
             }
         }
         if let Some(layout) = s.manifest.config.get("sim_layout").and_then(|v| v.as_table()) {

@@ -15,6 +15,8 @@ pub mod output;
 pub mod plot;
 pub mod report;
 pub mod tracks;
+#[cfg(test)]
+mod tests_appendix;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
