@@ -62,6 +62,9 @@ pub struct Computed {
     pub truth: Option<Trajectory>,
     pub sources: BTreeMap<String, SourceReport>,
     pub regimes: Vec<(i64, GnssRegime)>,
+    /// Table 1 metrics of the ground truth itself over the EIF's span (its sigma_U is the
+    /// terrain's, the floor any source can reach).
+    pub truth_table1: Option<metrics::LoopMetrics>,
 }
 
 pub fn compute(inp: &Inputs, params: &EifParams) -> Computed {
@@ -93,7 +96,12 @@ pub fn compute(inp: &Inputs, params: &EifParams) -> Computed {
     if let (Some(g), Some(r)) = (&truth, sources.get_mut("eif")) {
         r.nees_position = Some(metrics::position_nees(&eif.traj, g, 10_000_000_000).0);
     }
-    Computed { origin, eif, rtk, t265, truth, sources, regimes }
+    let truth_table1 = truth.as_ref().and_then(|g| {
+        let (a, b) = eif.traj.span()?;
+        let within: Vec<_> = g.samples.iter().filter(|s| s.t_ns >= a && s.t_ns <= b).cloned().collect();
+        metrics::loop_metrics(&Trajectory::from_samples("w", "sb", within))
+    });
+    Computed { origin, eif, rtk, t265, truth, sources, regimes, truth_table1 }
 }
 
 /// Reads a session, fuses it, writes `SESSION/eif.mcap` and the report files.
@@ -180,6 +188,7 @@ fn build_report(session: &Path, inp: &Inputs, c: &Computed, params: &EifParams, 
         duration_s: (span.1 - span.0) as f64 * 1e-9,
         enu_origin: c.origin.as_ref().map(|(o, t, r)| Origin { lat_deg: o.lat_deg, lon_deg: o.lon_deg, height_m: o.height_m, t_ns: *t, rtk_state: r.as_str().into() }),
         sources: c.sources.clone(),
+        ground_truth: c.truth_table1.clone(),
         used,
         rejected_total: inp.counts.values().map(|x| x.rejected_total()).sum(),
         streams: inp.counts.clone(),

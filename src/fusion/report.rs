@@ -83,6 +83,8 @@ pub struct Report {
     /// Origin of `w` (first good fix); absent without GNSS (then `w` is level at the start).
     pub enu_origin: Option<Origin>,
     pub sources: BTreeMap<String, SourceReport>,
+    /// The ground truth's own Table 1 metrics (simulated sessions).
+    pub ground_truth: Option<LoopMetrics>,
     pub used: Used,
     pub streams: BTreeMap<String, StreamCount>,
     pub rejected_total: u64,
@@ -123,6 +125,9 @@ impl Report {
                 f3(r.ape_max),
                 f3(r.rpe_rmse)
             );
+        }
+        if let Some(t) = &self.ground_truth {
+            let _ = writeln!(s, "| (truth) | {:>6.3} | {:>8.3} | {:>7.3} | {:>11.3} | {:>12} | {:>11} | {:>12} |", t.d, t.d_en, t.d_u, t.sigma_u, "-", "-", "-");
         }
         s
     }
