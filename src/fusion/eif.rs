@@ -33,6 +33,9 @@
 //! (moment form) because the IMU drives it hundreds of times per update; both forms give the
 //! same posterior.
 
+// Index loops are the clearest way to write small dense linear algebra.
+#![allow(clippy::needless_range_loop)]
+
 use crate::geom::{Quat, Vec3};
 
 use super::linalg::{self, Mat, Vecn, M3, N};
@@ -297,7 +300,7 @@ impl Eif {
         let rf = linalg::mv3(&r, f);
         let a_w = rf + Vec3::new(0.0, 0.0, -self.gravity);
         self.p = self.p + self.v.scale(dt) + a_w.scale(0.5 * dt * dt);
-        self.v = self.v + a_w.scale(dt);
+        self.v += a_w.scale(dt);
         self.q = (self.q * Quat::from_rotation_vector(omega.scale(dt))).normalized();
         self.t_ns = to_ns;
 
@@ -514,14 +517,14 @@ impl Eif {
     fn inject(&mut self, dx: &Vecn) {
         let v3 = |i: usize| Vec3::new(dx[i], dx[i + 1], dx[i + 2]);
         let (dp, dv, dth) = (v3(IP), v3(IV), v3(ITH));
-        self.p = self.p + dp;
-        self.v = self.v + dv;
+        self.p += dp;
+        self.v += dv;
         self.q = (self.q * Quat::from_rotation_vector(dth)).normalized();
-        self.ba = self.ba + v3(IBA);
-        self.bg = self.bg + v3(IBG);
+        self.ba += v3(IBA);
+        self.bg += v3(IBG);
         self.t265_scale += dx[IS];
         self.t265_kz += dx[IKZ];
-        self.gnss_bias = self.gnss_bias + v3(IGB);
+        self.gnss_bias += v3(IGB);
         if let Some(a) = self.anchor.as_mut() {
             // The displacement since the keyframe is modelled as δv·Δt: a correction moves
             // the keyframe with the present position, less what the velocity correction

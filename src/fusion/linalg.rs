@@ -2,6 +2,9 @@
 //! symmetric positive-definite factorisation (Cholesky), inverse and solve, and 3x3 helpers.
 //! Written out here rather than pulling a linear-algebra crate for one fixed size.
 
+// Index loops are the clearest way to write small dense linear algebra.
+#![allow(clippy::needless_range_loop)]
+
 use crate::geom::{Quat, Vec3};
 
 /// Dimension of the filter's error state (see `eif.rs` for the layout).
@@ -30,7 +33,7 @@ pub fn cholesky(a: &Mat) -> Option<Mat> {
         for k in 0..j {
             d -= l[j][k] * l[j][k];
         }
-        if !(d > 0.0) || !d.is_finite() {
+        if !d.is_finite() || d <= 0.0 {
             return None;
         }
         let d = d.sqrt();
@@ -173,7 +176,7 @@ pub fn inv3(a: &M3) -> Option<M3> {
     let c01 = a[1][2] * a[2][0] - a[1][0] * a[2][2];
     let c02 = a[1][0] * a[2][1] - a[1][1] * a[2][0];
     let det = a[0][0] * c00 + a[0][1] * c01 + a[0][2] * c02;
-    if !(det.abs() > 1e-300) || !det.is_finite() {
+    if !det.is_finite() || det.abs() <= 1e-300 {
         return None;
     }
     let d = 1.0 / det;

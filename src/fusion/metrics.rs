@@ -3,6 +3,9 @@
 //! (evo's APE/RPE, translation part, no alignment: every source is already in `w`) and the
 //! EIF's normalised estimation error squared (NEES).
 
+// Index loops are the clearest way to write small dense linear algebra.
+#![allow(clippy::needless_range_loop)]
+
 use std::collections::BTreeMap;
 
 use serde::Serialize;

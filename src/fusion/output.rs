@@ -3,6 +3,9 @@
 //! geodetic origin of `w` as a NavSatFix, and the session's `/tf_static`), and for people and
 //! tools: TUM (evo), CSV, KML (Google Earth) and GeoJSON per source.
 
+// Index loops are the clearest way to write small dense linear algebra.
+#![allow(clippy::needless_range_loop)]
+
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;

@@ -1,6 +1,9 @@
 //! The three localization sources of the paper's Table 1, as trajectories of `sb` in `w`:
 //! the EIF (all sensors merged by time), RTK-GPS alone and T265 alone.
 
+// Index loops are the clearest way to write small dense linear algebra.
+#![allow(clippy::needless_range_loop)]
+
 use std::collections::HashMap;
 
 use serde::Serialize;
