@@ -176,7 +176,11 @@ fn build_report(session: &Path, inp: &Inputs, c: &Computed, params: &EifParams, 
         notes.push(format!("no IMU orientation: initial orientation from {}", c.eif.stats.initial_orientation_source));
     }
     if inp.truth.is_some() && c.truth.is_none() {
-        notes.push("ground truth present but not comparable (no GNSS origin or no simulator origin)".into());
+        notes.push(if inp.sim_origin.is_none() {
+            "ground truth present but the manifest has no simulator origin (config.sim_layout): no APE/RPE".into()
+        } else {
+            "ground truth present but no GNSS origin to express it in: no APE/RPE".into()
+        });
     }
     let mut rtk_time_s: BTreeMap<String, f64> = BTreeMap::new();
     for w in c.regimes.windows(2) {
