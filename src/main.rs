@@ -76,6 +76,43 @@ enum Command {
         #[command(subcommand)]
         command: CtlCommand,
     },
+    /// Resynchronise a session's image streams on a reference stream's own timestamps; write
+    /// sync.csv and sync.json (in SESSION/sync or --out) and print a summary.
+    Sync {
+        session: PathBuf,
+        #[command(flatten)]
+        sync: SyncArgs,
+        /// Output folder (default SESSION/sync).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Export the synchronised sets: PNG, metric depth, raw with sidecars, aligned, PLY, poses, calibration.
+    Export {
+        session: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Comma list of color, depth, depth-preview, ir, raw, aligned, pose, ply, calib.
+        #[arg(long, default_value = sensorbox::reader::export::Format::DEFAULT)]
+        formats: String,
+        /// Cameras (cam_left) or streams (cam_left/color) to export (default: all).
+        #[arg(long, value_delimiter = ',', num_args = 1..)]
+        streams: Vec<String>,
+        #[command(flatten)]
+        sync: SyncArgs,
+        /// Frame of the PLY clouds (default: world when a world trajectory exists, else sb).
+        #[arg(long, value_enum)]
+        frame: Option<sensorbox::reader::export::PlyFrame>,
+        /// Trajectory for world clouds: eif, ground_truth, ... (default eif, else ground_truth).
+        #[arg(long)]
+        trajectory: Option<String>,
+        /// Worker threads (default: all cores).
+        #[arg(long)]
+        threads: Option<usize>,
+        #[arg(long)]
+        json: bool,
+    },
     /// Run the simulated box through the daemon into a session and show what it recorded.
     Demo {
         #[arg(long, default_value = "out")]
@@ -87,6 +124,25 @@ enum Command {
         #[arg(long, default_value_t = 1)]
         seed: u64,
     },
+}
+
+#[derive(clap::Args)]
+struct SyncArgs {
+    /// Reference stream, as topic or short name (default: cam_front/color).
+    #[arg(long)]
+    reference: Option<String>,
+    /// Matching tolerance in ms for every stream (default: half of each stream's frame period).
+    #[arg(long)]
+    tolerance: Option<f64>,
+    /// Use every N-th reference frame.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+    increment: u64,
+}
+
+impl SyncArgs {
+    fn options(&self, streams: Vec<String>) -> sensorbox::reader::sync::SyncOptions {
+        sensorbox::reader::sync::SyncOptions { reference: self.reference.clone(), tolerance_ms: self.tolerance, increment: self.increment as usize, streams }
+    }
 }
 
 #[derive(Subcommand)]
@@ -171,7 +227,55 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Ctl { socket, json, command } => Ok(ctl_cmd(&socket, json, command)),
         Command::Decode(args) => sensorbox::decode::run(args),
         Command::Demo { out, duration, profile, seed } => demo(out, duration, profile, seed),
+        Command::Sync { session, sync, out, json } => sync_cmd(&session, &sync, out, json),
+        Command::Export { session, out, formats, streams, sync, frame, trajectory, threads, json } => {
+            export_cmd(&session, out, &formats, streams, &sync, frame, trajectory, threads, json)
+        }
     }
+}
+
+fn sync_cmd(session: &Path, args: &SyncArgs, out: Option<PathBuf>, json: bool) -> Result<ExitCode> {
+    use sensorbox::reader::{session::SessionReader, sync};
+    let reader = SessionReader::open(session)?;
+    let result = sync::synchronise(&reader, &args.options(Vec::new()))?;
+    let summary = result.write(&out.unwrap_or_else(|| session.join("sync")))?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        print!("{}", summary.to_text());
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn export_cmd(
+    session: &Path,
+    out: PathBuf,
+    formats: &str,
+    streams: Vec<String>,
+    args: &SyncArgs,
+    frame: Option<sensorbox::reader::export::PlyFrame>,
+    trajectory: Option<String>,
+    threads: Option<usize>,
+    json: bool,
+) -> Result<ExitCode> {
+    use sensorbox::reader::{export, session::SessionReader, sync};
+    use std::io::IsTerminal;
+    let formats = export::Format::parse_list(formats)?;
+    if let Some(n) = threads {
+        rayon::ThreadPoolBuilder::new().num_threads(n.max(1)).build_global()?;
+    }
+    let reader = SessionReader::open(session)?;
+    // Sync every stream the session has: the selection only limits what is written.
+    let result = sync::synchronise(&reader, &args.options(Vec::new()))?;
+    let opts = export::ExportOptions { out, formats, streams, ply_frame: frame, trajectory, progress: std::io::stderr().is_terminal() };
+    let report = export::export(&reader, &result, &opts)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print!("{}", report.to_text());
+    }
+    Ok(ExitCode::SUCCESS)
 }
 
 /// A session folder (manifest gives nominal rates) or a single MCAP file.

@@ -2,6 +2,39 @@
 //! without the daemon: resynchronisation and export, pose fusion, mapping. It reads sessions
 //! through [`session::SessionReader`] and shares trajectories through [`trajectory`].
 
+pub mod align;
 pub mod camera;
+pub mod export;
+pub mod export_files;
 pub mod session;
+pub mod sync;
 pub mod trajectory;
+
+/// One simulated session shared by the reader stage's tests (rendering is the cost): small
+/// profile, 3 s at rest, frame drops raised to 5 % so that misses are many and countable.
+#[cfg(test)]
+pub(crate) mod test_session {
+    use std::path::PathBuf;
+    use std::sync::OnceLock;
+
+    use crate::config::{BoxConfig, SimProfile};
+    use crate::sim::run::{run, SimOptions};
+
+    pub const SEED: u64 = 5;
+    pub const DROP_PROBABILITY: f64 = 0.05;
+
+    pub fn dir() -> PathBuf {
+        static DIR: OnceLock<(tempfile::TempDir, PathBuf)> = OnceLock::new();
+        DIR.get_or_init(|| {
+            let tmp = tempfile::tempdir().unwrap();
+            let mut config = BoxConfig::simulated();
+            config.sim.profile = SimProfile::Small;
+            config.sim.seed = SEED;
+            config.sim.frame_drop_probability = DROP_PROBABILITY;
+            let out = run(&SimOptions { out_root: tmp.path().into(), name: "reader-tests".into(), duration: Some(3.0), config }).unwrap();
+            (tmp, out.session_dir)
+        })
+        .1
+        .clone()
+    }
+}
