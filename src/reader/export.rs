@@ -127,6 +127,8 @@ pub struct ExportOptions {
 #[derive(Debug, Clone, Serialize, Default)]
 pub struct ExportReport {
     pub session: String,
+    /// Not in export.json (which is in it), so the same session exports the same bytes anywhere.
+    #[serde(skip)]
     pub out: String,
     pub reference: String,
     pub sets: usize,
@@ -809,5 +811,235 @@ impl ExportReport {
             writeln!(s, "lost: {l}").unwrap();
         }
         s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::reader::sync::{synchronise, SyncOptions};
+    use crate::reader::test_session;
+
+    fn opts(out: &Path, formats: &str) -> ExportOptions {
+        ExportOptions { out: out.into(), formats: Format::parse_list(formats).unwrap(), streams: vec![], ply_frame: None, trajectory: None, progress: false }
+    }
+
+    fn read_png(path: &Path) -> (png::OutputInfo, Vec<u8>) {
+        let mut dec = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(path).unwrap())).read_info().unwrap();
+        let mut buf = vec![0; dec.output_buffer_size().unwrap()];
+        let info = dec.next_frame(&mut buf).unwrap();
+        buf.truncate(info.buffer_size());
+        (info, buf)
+    }
+
+    fn files_under(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
+        let mut out = BTreeMap::new();
+        let mut stack = vec![dir.to_path_buf()];
+        while let Some(d) = stack.pop() {
+            for e in std::fs::read_dir(&d).unwrap() {
+                let p = e.unwrap().path();
+                if p.is_dir() {
+                    stack.push(p);
+                } else {
+                    out.insert(p.strip_prefix(dir).unwrap().to_path_buf(), std::fs::read(&p).unwrap());
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn depth_pngs_read_back_to_the_recorded_metric_depth() {
+        let session = SessionReader::open(&test_session::dir()).unwrap();
+        let sync = synchronise(&session, &SyncOptions { increment: 7, ..SyncOptions::default() }).unwrap();
+        let tmp = tempfile::tempdir().unwrap();
+        let report = export(&session, &sync, &opts(tmp.path(), "depth,raw")).unwrap();
+        let scale = session.manifest.devices["cam_front"].depth_scale.unwrap();
+        // The recorded depth of each exported frame, read independently of the export.
+        let si = sync.streams.iter().position(|s| s.topic == "/cam_front/depth/image_rect_raw").unwrap();
+        let mut recorded: HashMap<u64, Vec<u16>> = HashMap::new();
+        session
+            .read(&["/cam_front/depth/image_rect_raw"], |m| {
+                let img = decode::image(m.data).unwrap();
+                recorded.insert(m.sequence as u64, img.data.chunks(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect());
+                Ok(())
+            })
+            .unwrap();
+        let mut checked = 0;
+        for set in &sync.sets {
+            let Some(m) = set.members[si] else { continue };
+            let f = sync.streams[si].frames[m.frame];
+            let path = tmp.path().join("cam_front/depth").join(file_name("cam_front", "depth_mm", set.index, f.t_ns, "png"));
+            let (info, buf) = read_png(&path);
+            assert_eq!((info.bit_depth, info.color_type), (png::BitDepth::Sixteen, png::ColorType::Grayscale));
+            let mm: Vec<u16> = buf.chunks(2).map(|c| u16::from_be_bytes([c[0], c[1]])).collect();
+            let units = &recorded[&f.seq];
+            assert_eq!(mm.len(), units.len());
+            for (a, u) in mm.iter().zip(units) {
+                assert_eq!(*a, metres_to_mm((*u as f64 * scale) as f32));
+                assert!((*a as f64 / 1000.0 - *u as f64 * scale).abs() <= 0.0005 + 1e-9, "metric millimetres");
+            }
+            assert!(units.iter().filter(|u| **u > 0).count() > units.len() / 2, "mostly valid depth");
+            // The raw file is the recorded bytes; its sidecar says how to read them.
+            let raw = tmp.path().join("cam_front/raw").join(file_name("cam_front", "depth", set.index, f.t_ns, "raw"));
+            let bytes = std::fs::read(&raw).unwrap();
+            let side: serde_json::Value = serde_json::from_slice(&std::fs::read(raw.with_extension("raw.json")).unwrap()).unwrap();
+            assert_eq!(side["format"], "16UC1");
+            assert_eq!(side["depth_scale"].as_f64(), Some(scale));
+            assert_eq!(side["stride"].as_u64().unwrap() * side["height"].as_u64().unwrap(), bytes.len() as u64);
+            assert_eq!(side["intrinsics"]["fx"].as_f64(), Some(session.manifest.devices["cam_front"].intrinsics["depth"].fx));
+            assert_eq!(bytes.chunks(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect::<Vec<_>>(), *units);
+            checked += 1;
+        }
+        assert_eq!(checked, std::fs::read_dir(tmp.path().join("cam_front/depth")).unwrap().count());
+        assert!(checked >= 5 && report.files["depth"] >= checked);
+    }
+
+    #[test]
+    fn depth_aligned_to_colour_matches_the_simulated_scene_seen_from_the_colour_camera() {
+        use crate::sim::{layout::VineyardLayout, rng::Rng, scene::Vineyard};
+        let session = SessionReader::open(&test_session::dir()).unwrap();
+        let sync = synchronise(&session, &SyncOptions { increment: 15, streams: vec!["cam_left/color".into(), "cam_left/depth".into()], ..SyncOptions::default() }).unwrap();
+        let tmp = tempfile::tempdir().unwrap();
+        let mut o = opts(tmp.path(), "aligned");
+        o.streams = vec!["cam_left".into()];
+        export(&session, &sync, &o).unwrap();
+        // The simulator's own scene for this seed, and the box's true pose (at rest in the first
+        // seconds, so frame timing does not matter).
+        let root = Rng::new(test_session::SEED);
+        let scene = Vineyard::new(&VineyardLayout::paper_block(&mut root.fork("layout")), &mut root.fork("scene"));
+        let truth = crate::reader::trajectory::Trajectory::load_odometry(&session, "/ground_truth/odom").unwrap();
+        let manifest = &session.manifest;
+        let color_in_sb = frame_pose(manifest, "cam_left_color_optical_frame", "sb").unwrap();
+        let color = CameraModel::from_intrinsics(&manifest.devices["cam_left"].intrinsics["color"]).unwrap();
+        let depth = CameraModel::from_intrinsics(&manifest.devices["cam_left"].intrinsics["depth"]).unwrap();
+        let ci = sync.streams.iter().position(|s| s.short == "cam_left/color").unwrap();
+        let di = sync.streams.iter().position(|s| s.short == "cam_left/depth").unwrap();
+        let mut sets = 0;
+        for set in &sync.sets {
+            let (Some(_), Some(dm)) = (set.members[ci], set.members[di]) else { continue };
+            let t = sync.streams[di].frames[dm.frame].t_ns;
+            let (_, buf) = read_png(&tmp.path().join("cam_left/depth_aligned_to_color").join(file_name("cam_left", "depth_mm_aligned", set.index, t, "png")));
+            let aligned: Vec<f64> = buf.chunks(2).map(|c| u16::from_be_bytes([c[0], c[1]]) as f64 / 1000.0).collect();
+            let world_from_color = truth.interpolate(t, i64::MAX).unwrap().compose(&color_in_sb);
+            let (mut err_aligned, mut err_naive) = (Vec::new(), Vec::new());
+            for y in (0..color.height).step_by(4) {
+                for x in (0..color.width).step_by(4) {
+                    let z = aligned[(y * color.width + x) as usize];
+                    let ray = color.deproject([x as f64, y as f64], 1.0);
+                    let dir = world_from_color.rotation.rotate(ray);
+                    let Some(hit) = scene.raycast(world_from_color.translation, dir, 8.0) else { continue };
+                    let z_true = hit.distance / ray.norm();
+                    if z <= 0.0 || z_true > 6.0 {
+                        continue;
+                    }
+                    err_aligned.push((z - z_true).abs() / z_true);
+                    // Without alignment: the depth pixel at the same image position (scaled),
+                    // which is what using depth in colour geometry unregistered gives.
+                    let (u, v) = ((x as f64 * depth.width as f64 / color.width as f64) as u32, (y as f64 * depth.height as f64 / color.height as f64) as u32);
+                    let zn = depth_raw_at(&session, &sync, di, dm.frame, u, v);
+                    if zn > 0.0 {
+                        err_naive.push((zn - z_true).abs() / z_true);
+                    }
+                }
+            }
+            let median = |v: &mut Vec<f64>| {
+                v.sort_by(f64::total_cmp);
+                v[v.len() / 2]
+            };
+            assert!(err_aligned.len() > 500, "{} colour pixels with depth and truth", err_aligned.len());
+            let (ma, mn) = (median(&mut err_aligned), median(&mut err_naive));
+            eprintln!("set {}: median relative error aligned {ma:.4}, unregistered {mn:.4} ({} pixels)", set.index, err_aligned.len());
+            assert!(ma < 0.03, "median relative error of aligned depth {ma}");
+            assert!(mn > 2.0 * ma, "unregistered depth ({mn}) should be clearly worse than aligned ({ma})");
+            sets += 1;
+        }
+        assert!(sets >= 2);
+    }
+
+    /// Recorded depth (metres) of one frame at one pixel, read straight from the file.
+    fn depth_raw_at(session: &SessionReader, sync: &SyncResult, si: usize, frame: usize, u: u32, v: u32) -> f64 {
+        thread_local! {
+            static CACHE: std::cell::RefCell<HashMap<(String, u64), (u32, Vec<u16>)>> = Default::default();
+        }
+        let s = &sync.streams[si];
+        let ord = s.frames[frame].ordinal;
+        let scale = session.manifest.devices[&s.device].depth_scale.unwrap();
+        CACHE.with(|c| {
+            let mut c = c.borrow_mut();
+            let key = (s.topic.clone(), ord);
+            if !c.contains_key(&key) {
+                let mut n = 0;
+                session
+                    .read(&[s.topic.as_str()], |m| {
+                        if n == ord {
+                            let img = decode::image(m.data).unwrap();
+                            c.insert(key.clone(), (img.width, img.data.chunks(2).map(|b| u16::from_le_bytes([b[0], b[1]])).collect()));
+                        }
+                        n += 1;
+                        Ok(())
+                    })
+                    .unwrap();
+            }
+            let (w, d) = &c[&key];
+            d[(v * w + u) as usize] as f64 * scale
+        })
+    }
+
+    #[test]
+    fn output_is_the_same_bytes_for_one_and_two_threads() {
+        let session = SessionReader::open(&test_session::dir()).unwrap();
+        let sync = synchronise(&session, &SyncOptions { increment: 9, ..SyncOptions::default() }).unwrap();
+        let formats = "color,depth,depth-preview,ir,raw,aligned,pose,ply,calib";
+        let mut outs = Vec::new();
+        for threads in [1, 2] {
+            let tmp = tempfile::tempdir().unwrap();
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| export(&session, &sync, &opts(tmp.path(), formats))).unwrap();
+            outs.push((files_under(tmp.path()), tmp));
+        }
+        assert!(outs[0].0.len() > 100);
+        assert_eq!(outs[0].0.keys().collect::<Vec<_>>(), outs[1].0.keys().collect::<Vec<_>>());
+        for (k, v) in &outs[0].0 {
+            assert!(outs[1].0[k] == *v, "{} differs between 1 and 2 threads", k.display());
+        }
+    }
+
+    #[test]
+    fn a_truncated_camera_file_exports_what_it_holds_and_says_what_is_missing() {
+        let src = test_session::dir();
+        let tmp = tempfile::tempdir().unwrap();
+        for e in std::fs::read_dir(&src).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_file() {
+                std::fs::copy(&p, tmp.path().join(p.file_name().unwrap())).unwrap();
+            }
+        }
+        // cam_right cut at 60 %: its later frames are gone; cam_left's file is gone entirely.
+        let f = tmp.path().join("cam_right.mcap");
+        let len = std::fs::metadata(&f).unwrap().len();
+        std::fs::OpenOptions::new().write(true).open(&f).unwrap().set_len(len * 6 / 10).unwrap();
+        std::fs::remove_file(tmp.path().join("cam_left.mcap")).unwrap();
+        let session = SessionReader::open(tmp.path()).unwrap();
+        let sync = synchronise(&session, &SyncOptions::default()).unwrap();
+        assert!(sync.losses.iter().any(|(p, _)| p.ends_with("cam_right.mcap")), "{:?}", sync.losses);
+        let out = tempfile::tempdir().unwrap();
+        let report = export(&session, &sync, &opts(out.path(), "color,depth")).unwrap();
+        assert!(report.missing.iter().any(|m| m.starts_with("cam_left/color")), "{:?}", report.missing);
+        assert!(report.missing.iter().any(|m| m.starts_with("cam_left/depth")), "{:?}", report.missing);
+        assert!(report.losses.iter().any(|l| l.contains("cam_right.mcap")));
+        let right = report.missed_frames["cam_right/color"];
+        assert!(right > sync.sets.len() / 5, "the cut part of cam_right is missed: {right} of {}", sync.sets.len());
+        let n_right = std::fs::read_dir(out.path().join("cam_right/color")).unwrap().count();
+        assert_eq!(n_right, sync.sets.len() - right);
+        assert!(!out.path().join("cam_left").exists());
+        // Unknown names are refused with the list of what exists.
+        let mut o = opts(out.path(), "color");
+        o.streams = vec!["cam_back".into()];
+        match export(&session, &sync, &o) {
+            Err(ExportError::UnknownStream { cameras, .. }) => assert!(cameras.contains("cam_front")),
+            other => panic!("{other:?}"),
+        }
+        assert!(matches!(Format::parse_list("color,jpeg"), Err(ExportError::UnknownFormat { .. })));
     }
 }
