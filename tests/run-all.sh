@@ -24,6 +24,8 @@ venv=target/test-venv
 if [ ! -x "$venv/bin/python3" ]; then python3 -m venv "$venv"; fi
 "$venv/bin/python3" -m pip install --quiet --disable-pip-version-check \
   mcap==1.6.0 mcap-ros2-support==0.6.0 rosbags==0.11.9
+# An independent PLY reader for the export test (tests/export.rs).
+"$venv/bin/python3" -m pip install --quiet --disable-pip-version-check plyfile==1.1.2
 export PATH="$PWD/$venv/bin:$PATH"
 
 # Under CI a missing checker is a failure, not a skip.

@@ -450,7 +450,7 @@ fn export_camera(session: &SessionReader, ctx: &Ctx, ci: usize, bar: &ProgressBa
         batch.clear();
         Ok(())
     };
-    session.read_device(&plan.device, &topic_refs, |m| {
+    session.read_tolerant(Some(&plan.device), &topic_refs, |m| {
         let Some((kind, si, map)) = lookup.get(m.topic) else { return Ok(()) };
         let ord = ordinals.entry(m.topic.to_string()).or_default();
         let ordinal = *ord;

@@ -135,6 +135,37 @@ impl SessionReader {
     }
 }
 
+impl SessionReader {
+    /// [`Self::read`] for a partial session: a file that cannot be read at all (empty, not
+    /// MCAP, unreadable) is skipped and reported in the losses with its error, instead of
+    /// failing the read; `device` restricts the read to one device's files.
+    pub fn read_tolerant<F>(&self, device: Option<&str>, topics: &[&str], mut f: F) -> Result<ReadLosses, ReaderError>
+    where
+        F: FnMut(&Message<'_>) -> Result<(), ReaderError>,
+    {
+        let mut losses = ReadLosses::default();
+        for (name, paths) in self.files.iter().filter(|(n, _)| device.is_none_or(|d| d == n)) {
+            for path in paths {
+                let mut v = Visitor { device: name, path, topics, f: &mut f, error: None };
+                let scan = inspect::scan_file(path, &mut v);
+                if let Some(e) = v.error {
+                    return Err(e);
+                }
+                match scan {
+                    Ok(scan) => {
+                        if let Some(loss) = scan.loss.as_ref().filter(|l| l.lost_anything()) {
+                            losses.files.push((path.clone(), format!("{loss:?}")));
+                        }
+                    }
+                    // The error names the file itself; keep only what went wrong.
+                    Err(e) => losses.files.push((path.clone(), format!("not read ({})", e.to_string().trim_start_matches(&format!("{}: ", path.display()))))),
+                }
+            }
+        }
+        Ok(losses)
+    }
+}
+
 fn is_split_file_of(p: &Path, device: &str) -> bool {
     let Some(stem) = p.file_stem().and_then(|s| s.to_str()) else { return false };
     stem.strip_prefix(device)

@@ -38,8 +38,8 @@ pub enum SyncError {
     Reader(#[from] ReaderError),
     #[error("unknown stream {name:?} (image streams of this session: {available})")]
     UnknownStream { name: String, available: String },
-    #[error("{session}: the reference stream {topic} has no frames in the files (image streams with frames: {available})")]
-    NoReferenceFrames { session: PathBuf, topic: String, available: String },
+    #[error("{session}: the reference stream {topic} has no frames in the files (image streams with frames: {available}){losses}")]
+    NoReferenceFrames { session: PathBuf, topic: String, available: String, losses: String },
     #[error("{session}: no image streams (the manifest declares none of type {IMAGE_TYPE})")]
     NoImageStreams { session: PathBuf },
     #[error("--tolerance {0} ms: must be positive and finite")]
@@ -136,7 +136,7 @@ pub fn load_streams(session: &SessionReader, topics: &[String]) -> Result<(Vec<I
     }
     let wanted: Vec<&str> = topics.iter().map(String::as_str).collect();
     let mut raw: BTreeMap<String, Raw> = topics.iter().map(|t| (t.clone(), Raw::default())).collect();
-    let losses = session.read(&wanted, |m| {
+    let losses = session.read_tolerant(None, &wanted, |m| {
         let r = raw.get_mut(m.topic).expect("read only asked topics");
         let h = decode::header_of(m.data).map_err(|e| ReaderError::Decode {
             path: m.path.to_path_buf(),
@@ -554,6 +554,7 @@ pub fn synchronise(session: &SessionReader, opts: &SyncOptions) -> Result<SyncRe
             session: session.dir.clone(),
             topic: reference_topic,
             available: streams.iter().map(|s| s.short.clone()).collect::<Vec<_>>().join(", "),
+            losses: losses.iter().map(|(p, l)| format!("; {}: {l}", p.display())).collect(),
         });
     };
     let tolerances_ns: Vec<i64> = streams
@@ -610,7 +611,7 @@ pub fn load_trajectories(session: &SessionReader) -> Result<Vec<PoseSource>, Syn
         sources.push(("eif", FUSED_TRAJECTORY_TOPIC));
     }
     for (name, topic) in sources {
-        match Trajectory::load_odometry(session, topic) {
+        match Trajectory::load_odometry_partial(session, topic, true) {
             Ok(t) if !t.is_empty() => out.push(PoseSource { name: name.into(), topic: topic.into(), trajectory: t }),
             Ok(_) | Err(ReaderError::NoSuchTopic { .. }) => tracing::warn!("{topic}: no poses in the files"),
             Err(e) => return Err(e.into()),

@@ -66,11 +66,17 @@ impl Trajectory {
 
     /// Reads `nav_msgs/Odometry` messages of `topic` from a session, timed by `header.stamp`.
     pub fn load_odometry(session: &SessionReader, topic: &str) -> Result<Trajectory, ReaderError> {
+        Self::load_odometry_partial(session, topic, false)
+    }
+
+    /// [`Self::load_odometry`]; with `skip_unreadable`, files that cannot be read at all (a
+    /// partial session) are skipped as [`SessionReader::read_tolerant`] does.
+    pub fn load_odometry_partial(session: &SessionReader, topic: &str, skip_unreadable: bool) -> Result<Trajectory, ReaderError> {
         let mut samples = Vec::new();
         let mut frames: Option<(String, String)> = None;
         let mut index = 0u64;
         let mut seen = false;
-        session.read(&[topic], |m| {
+        let on_message = |m: &crate::reader::session::Message<'_>| {
             seen = true;
             let o = decode::odometry(m.data).map_err(|e| ReaderError::Decode {
                 path: m.path.to_path_buf(),
@@ -87,7 +93,12 @@ impl Trajectory {
                 pose_cov: o.pose_cov,
             });
             Ok(())
-        })?;
+        };
+        if skip_unreadable {
+            session.read_tolerant(None, &[topic], on_message)?;
+        } else {
+            session.read(&[topic], on_message)?;
+        }
         if !seen {
             return Err(ReaderError::NoSuchTopic {
                 session: session.dir.clone(),
