@@ -31,7 +31,7 @@ impl DepthColorRig {
         for v in 0..dh {
             for u in 0..dw {
                 let z = depth_m[v * dw + u];
-                if !(z > 0.0) {
+                if z.is_nan() || z <= 0.0 {
                     continue;
                 }
                 let z = z as f64;
@@ -75,7 +75,7 @@ impl DepthColorRig {
         for v in 0..dh {
             for u in 0..dw {
                 let z = depth_m[v * dw + u];
-                if !(z > 0.0) {
+                if z.is_nan() || z <= 0.0 {
                     continue;
                 }
                 let p = self.color_from_depth.transform_point(self.depth.deproject([u as f64, v as f64], z as f64));

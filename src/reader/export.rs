@@ -420,8 +420,9 @@ fn expected(plan: &CameraPlan, set: &crate::reader::sync::SyncSet) -> usize {
 fn export_camera(session: &SessionReader, ctx: &Ctx, ci: usize, bar: &ProgressBar) -> Result<(BTreeMap<String, usize>, u64), ExportError> {
     let plan = &ctx.plans[ci];
     let sync = ctx.sync;
-    // (topic) -> (kind, stream index, ordinal -> set)
-    let mut lookup: HashMap<String, (String, usize, HashMap<u64, (usize, usize)>)> = HashMap::new();
+    // topic -> (kind, stream index, ordinal -> (set, frame index))
+    type Lookup = HashMap<String, (String, usize, HashMap<u64, (usize, usize)>)>;
+    let mut lookup: Lookup = HashMap::new();
     for kind in &plan.needed {
         let si = plan.streams[kind];
         let s = &sync.streams[si];
@@ -731,7 +732,10 @@ fn export_job(ctx: &Ctx, job: &Job) -> Result<Vec<(String, u64)>, ExportError> {
     Ok(written)
 }
 
-fn write_poses(sync: &SyncResult, out: &Path) -> Result<(BTreeMap<String, usize>, u64, Vec<String>), ExportError> {
+/// Files written per kind, bytes, and what could not be written.
+type Written = (BTreeMap<String, usize>, u64, Vec<String>);
+
+fn write_poses(sync: &SyncResult, out: &Path) -> Result<Written, ExportError> {
     let mut counts = BTreeMap::new();
     let mut bytes = 0;
     let mut missing = Vec::new();
@@ -959,8 +963,9 @@ mod tests {
 
     /// Recorded depth (metres) of one frame at one pixel, read straight from the file.
     fn depth_raw_at(session: &SessionReader, sync: &SyncResult, si: usize, frame: usize, u: u32, v: u32) -> f64 {
+        type Frames = HashMap<(String, u64), (u32, Vec<u16>)>;
         thread_local! {
-            static CACHE: std::cell::RefCell<HashMap<(String, u64), (u32, Vec<u16>)>> = Default::default();
+            static CACHE: std::cell::RefCell<Frames> = Default::default();
         }
         let s = &sync.streams[si];
         let ord = s.frames[frame].ordinal;

@@ -59,7 +59,7 @@ pub fn depth_preview(depth_m: &[f32]) -> Vec<u8> {
     let (lo, hi) = PREVIEW_RANGE_M;
     let mut out = Vec::with_capacity(depth_m.len() * 3);
     for &z in depth_m {
-        if !(z > 0.0) {
+        if z.is_nan() || z <= 0.0 {
             out.extend_from_slice(&[0, 0, 0]);
             continue;
         }

@@ -128,7 +128,10 @@ pub fn resolve_stream(topics: &[String], name: &str) -> Result<String, SyncError
 }
 
 /// Reads the times of every frame of `topics` (headers only are decoded).
-pub fn load_streams(session: &SessionReader, topics: &[String]) -> Result<(Vec<ImageStream>, Vec<(PathBuf, String)>), SyncError> {
+/// Files that were damaged, truncated or not readable, with what happened.
+pub type FileLosses = Vec<(PathBuf, String)>;
+
+pub fn load_streams(session: &SessionReader, topics: &[String]) -> Result<(Vec<ImageStream>, FileLosses), SyncError> {
     #[derive(Default)]
     struct Raw {
         frames: Vec<(u32, i64, i64)>,
@@ -276,7 +279,7 @@ fn fit_clock(frames: &mut [Frame], nominal_period_ns: f64) -> ClockFit {
     if frames.len() < 10 {
         return fallback(frames, format!("{} frames: too few for a clock fit", frames.len()));
     }
-    if !(nominal_period_ns > 0.0) {
+    if nominal_period_ns.is_nan() || nominal_period_ns <= 0.0 {
         return fallback(frames, "no nominal rate".into());
     }
     let seq0 = frames.iter().map(|f| f.seq).min().unwrap_or(0);
@@ -368,8 +371,7 @@ pub fn assign(reference: &[i64], candidates: &[i64], tol_ns: i64) -> Vec<Option<
             j += 1;
         }
         // Insert after the whole group, so no chain uses reference i twice.
-        for e in start..edges.len() {
-            let (_, j, score, _) = edges[e];
+        for (e, &(_, j, score, _)) in edges.iter().enumerate().skip(start) {
             let mut k = j + 1;
             while k <= m {
                 if tree[k].is_none_or(|b| score > b.0) {
