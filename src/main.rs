@@ -237,7 +237,10 @@ fn run(cli: Cli) -> Result<ExitCode> {
 fn sync_cmd(session: &Path, args: &SyncArgs, out: Option<PathBuf>, json: bool) -> Result<ExitCode> {
     use sensorbox::reader::{session::SessionReader, sync};
     let reader = SessionReader::open(session)?;
-    let result = sync::synchronise(&reader, &args.options(Vec::new()))?;
+    let spinner = reading_spinner(session);
+    let result = sync::synchronise(&reader, &args.options(Vec::new()));
+    spinner.finish_and_clear();
+    let result = result?;
     let summary = result.write(&out.unwrap_or_else(|| session.join("sync")))?;
     if json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
@@ -245,6 +248,17 @@ fn sync_cmd(session: &Path, args: &SyncArgs, out: Option<PathBuf>, json: bool) -
         print!("{}", summary.to_text());
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// A spinner on stderr while a session's timestamps are read (hidden when stderr is not a terminal).
+fn reading_spinner(session: &Path) -> indicatif::ProgressBar {
+    use std::io::IsTerminal;
+    if !std::io::stderr().is_terminal() {
+        return indicatif::ProgressBar::hidden();
+    }
+    let s = indicatif::ProgressBar::new_spinner().with_message(format!("reading {}", session.display()));
+    s.enable_steady_tick(std::time::Duration::from_millis(120));
+    s
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -267,7 +281,10 @@ fn export_cmd(
     }
     let reader = SessionReader::open(session)?;
     // Sync every stream the session has: the selection only limits what is written.
-    let result = sync::synchronise(&reader, &args.options(Vec::new()))?;
+    let spinner = reading_spinner(session);
+    let result = sync::synchronise(&reader, &args.options(Vec::new()));
+    spinner.finish_and_clear();
+    let result = result?;
     let opts = export::ExportOptions { out, formats, streams, ply_frame: frame, trajectory, progress: std::io::stderr().is_terminal() };
     let report = export::export(&reader, &result, &opts)?;
     if json {

@@ -803,7 +803,7 @@ impl ExportReport {
         }
         writeln!(s, "  {:.1} MB", self.bytes as f64 / 1e6).unwrap();
         if let Some(f) = self.ply_frame {
-            writeln!(s, "  point clouds in {f:?}{}", self.trajectory.as_ref().map(|t| format!(" (trajectory {t})")).unwrap_or_default()).unwrap();
+            writeln!(s, "  point clouds in the {} frame{}", serde_json::to_value(f).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default(), self.trajectory.as_ref().map(|t| format!(" (trajectory {t})")).unwrap_or_default()).unwrap();
         }
         for (st, n) in &self.missed_frames {
             writeln!(s, "  {st}: no frame within tolerance in {n} sets (not exported for those sets)").unwrap();
@@ -959,6 +959,44 @@ mod tests {
             sets += 1;
         }
         assert!(sets >= 2);
+    }
+
+    #[test]
+    fn world_clouds_lie_on_the_simulated_scene() {
+        use crate::sim::{layout::VineyardLayout, rng::Rng, scene::Vineyard};
+        let session = SessionReader::open(&test_session::dir()).unwrap();
+        let sync = synchronise(&session, &SyncOptions { increment: 20, ..SyncOptions::default() }).unwrap();
+        let tmp = tempfile::tempdir().unwrap();
+        let report = export(&session, &sync, &opts(tmp.path(), "ply")).unwrap();
+        assert_eq!((report.ply_frame, report.trajectory.as_deref()), (Some(PlyFrame::World), Some("ground_truth")));
+        let root = Rng::new(test_session::SEED);
+        let scene = Vineyard::new(&VineyardLayout::paper_block(&mut root.fork("layout")), &mut root.fork("scene"));
+        let mut clouds = 0;
+        for cam in ["cam_left", "cam_front", "cam_right"] {
+            for e in std::fs::read_dir(tmp.path().join(cam).join("ply")).unwrap() {
+                let bytes = std::fs::read(e.unwrap().path()).unwrap();
+                let end = bytes.windows(11).position(|w| w == b"end_header\n").unwrap() + 11;
+                let body = &bytes[end..];
+                assert_eq!(body.len() % 15, 0);
+                // Every 50th point: its distance to the nearest true surface.
+                let mut d: Vec<f64> = body
+                    .chunks_exact(15)
+                    .step_by(50)
+                    .map(|c| {
+                        let f = |k: usize| f32::from_le_bytes(c[k..k + 4].try_into().unwrap()) as f64;
+                        scene.distance_to_surface(crate::geom::Vec3::new(f(0), f(4), f(8)))
+                    })
+                    .collect();
+                d.sort_by(f64::total_cmp);
+                let median = d[d.len() / 2];
+                eprintln!("{cam}: median distance of world points to the scene {median:.4} m ({} sampled)", d.len());
+                // Depth noise of the small profile is a few cm at the ranges seen; a wrong
+                // extrinsic or pose would put points decimetres off.
+                assert!(median < 0.05, "{cam}: median distance {median} m");
+                clouds += 1;
+            }
+        }
+        assert!(clouds >= 6);
     }
 
     /// Recorded depth (metres) of one frame at one pixel, read straight from the file.
