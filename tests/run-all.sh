@@ -27,7 +27,7 @@ fi
 venv=target/test-venv
 if [ ! -x "$venv/bin/python3" ]; then python3 -m venv "$venv"; fi
 "$venv/bin/python3" -m pip install --quiet --disable-pip-version-check \
-  mcap==1.6.0 mcap-ros2-support==0.6.0 rosbags==0.11.9 websockets==15.0.1
+  mcap==1.6.0 mcap-ros2-support==0.6.0 rosbags==0.11.9 websockets==15.0.1 plyfile==1.1.2
 # playwright-core only (no browser download: it drives /usr/bin/chromium), from the lock file.
 [ -d tests/browser/node_modules/playwright-core ] || (cd tests/browser && npm ci --no-audit --no-fund --quiet)
 export PATH="$PWD/$venv/bin:$PATH"
