@@ -295,6 +295,8 @@ pub struct Emulator<M: MotionSource, T: TimeSource> {
     schedule: Option<OutputSchedule>,
     /// Tick of the next packet (10 kHz, since power-up).
     next_tick: u64,
+    /// Device time (s) at which the last injected stall ended: packets due before it are lost.
+    stalled_until_s: f64,
     packet_counter: u16,
     packet_index: u64,
     faults: Vec<ScheduledFault>,
@@ -319,6 +321,7 @@ impl<M: MotionSource, T: TimeSource> Emulator<M, T> {
             pending_baud: None,
             schedule: None,
             next_tick: 0,
+            stalled_until_s: f64::NEG_INFINITY,
             packet_counter: 0,
             packet_index: 0,
             faults,
@@ -620,11 +623,11 @@ impl<M: MotionSource, T: TimeSource> Emulator<M, T> {
         self.next_tick = schedule.next_tick_after(tick);
         let Some(due) = schedule.due_at(tick) else { return Ok(true) };
         self.time.wait_until(tick as f64 / SAMPLE_TIME_FINE_HZ as f64);
-        // A device stall (an injected fault) leaves the clock well past this tick: such packets
-        // are lost, as a real device that hung loses them. Being a little late is only the
-        // emulator thread waiting for a core on a busy host: a real MTi-300 would not skip
-        // those samples, so they are sent late (its buffer) rather than dropped.
-        let late = self.time.now_s() - tick as f64 / SAMPLE_TIME_FINE_HZ as f64;
+        // A device stall (an injected fault) loses the packets due while it lasted, as a real
+        // device that hung loses them. Any other lateness is only the emulator thread waiting
+        // for a core on a busy host: a real MTi-300 is its own hardware and would not skip
+        // those samples, so they are sent late (its buffer) rather than dropped, however late.
+        let tick_s = tick as f64 / SAMPLE_TIME_FINE_HZ as f64;
         let mut garbage = Vec::new();
         let mut corrupt = false;
         let mut drop_now = false;
@@ -646,6 +649,7 @@ impl<M: MotionSource, T: TimeSource> Emulator<M, T> {
                     while Instant::now() < until && !stop.load(Ordering::Relaxed) {
                         thread::sleep(Duration::from_millis(5).min(until - Instant::now()));
                     }
+                    self.stalled_until_s = self.time.now_s();
                 }
                 Fault::Disconnect => {
                     self.report.disconnected = true;
@@ -654,7 +658,7 @@ impl<M: MotionSource, T: TimeSource> Emulator<M, T> {
             }
         }
         self.packet_index += 1;
-        let lost_to_stall = late > 0.5;
+        let lost_to_stall = tick_s < self.stalled_until_s;
         let packet = self.build_packet(tick, &due);
         self.packet_counter = self.packet_counter.wrapping_add(1);
         if drop_now || lost_to_stall {
