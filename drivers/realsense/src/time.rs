@@ -72,6 +72,22 @@ impl RuntimeVersion {
     }
 }
 
+/// The oldest runtime the shim lowers the requested API version to: realsense-rust 1.3.0's
+/// calls were checked against the 2.53.1 library (every function present, enums and structs
+/// unchanged; ../shared/reference/realsense-sdk.md §1.3).
+pub const SHIM_OLDEST: RuntimeVersion = RuntimeVersion { major: 2, minor: 53, patch: 0 };
+
+/// The API version the `rs2_create_context` shim passes on: the runtime's own when the
+/// application was compiled for a newer minor of the same major and the runtime is one the
+/// ABI was checked against; otherwise the application's, unchanged (so librealsense still
+/// reports a real mismatch, e.g. a major one or an older runtime).
+pub fn forwarded_api_version(app: i32, runtime: i32) -> i32 {
+    match (RuntimeVersion::from_api(app), RuntimeVersion::from_api(runtime)) {
+        (Some(a), Some(r)) if a.major == r.major && r >= SHIM_OLDEST && r < a => runtime,
+        _ => app,
+    }
+}
+
 impl std::fmt::Display for RuntimeVersion {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(f, "{}.{}.{}", self.major, self.minor, self.patch)
@@ -92,6 +108,17 @@ mod tests {
         assert!(RuntimeVersion::from_api(25000).unwrap().t265_supported());
         assert_eq!(RuntimeVersion::from_api(25605).unwrap().to_api(), 25605);
         assert_eq!(RuntimeVersion::from_api(0), None);
+    }
+
+    #[test]
+    fn the_shim_lowers_only_a_newer_minor_on_a_checked_runtime() {
+        assert_eq!(forwarded_api_version(25605, 25301), 25301);
+        assert_eq!(forwarded_api_version(25605, 25605), 25605);
+        assert_eq!(forwarded_api_version(25605, 25701), 25605);
+        // Older than the checked runtime, or another major: left for librealsense to refuse.
+        assert_eq!(forwarded_api_version(25605, 25001), 25605);
+        assert_eq!(forwarded_api_version(25605, 30000), 25605);
+        assert_eq!(forwarded_api_version(25605, 0), 25605);
     }
 
     #[test]

@@ -1,0 +1,141 @@
+//! realsense-rust frames and profiles into the crate's plain structs. Live cameras and bag
+//! playback both deliver `CompositeFrame`s, so both go through this one conversion.
+
+use std::sync::Arc;
+
+use realsense_rust::base::{Rs2Extrinsics, Rs2Intrinsics};
+use realsense_rust::frame::{
+    ColorFrame, CompositeFrame, Confidence as RsConfidence, DepthFrame, FisheyeFrame, FrameEx, ImageFrame, InfraredFrame, PoseFrame,
+};
+use realsense_rust::kind::{Rs2DistortionModel, Rs2Format, Rs2FrameMetadata, Rs2StreamKind, Rs2TimestampDomain};
+use realsense_rust::stream_profile::StreamProfile;
+
+use crate::frame::{Confidence, Extrinsics, Frame, FrameMetadata, Intrinsics, PixelFormat, PoseSample, StreamKind, VideoFrame};
+use crate::time::ClockDomain;
+
+pub(crate) fn domain(d: Rs2TimestampDomain) -> ClockDomain {
+    match d {
+        Rs2TimestampDomain::HardwareClock => ClockDomain::HardwareClock,
+        Rs2TimestampDomain::SystemTime => ClockDomain::SystemTime,
+        Rs2TimestampDomain::GlobalTime => ClockDomain::GlobalTime,
+    }
+}
+
+pub(crate) fn pixel_format(f: Rs2Format) -> Option<PixelFormat> {
+    match f {
+        Rs2Format::Rgb8 => Some(PixelFormat::Rgb8),
+        Rs2Format::Z16 => Some(PixelFormat::Z16),
+        Rs2Format::Y8 => Some(PixelFormat::Y8),
+        _ => None,
+    }
+}
+
+pub(crate) fn stream_kind(p: &StreamProfile) -> Option<StreamKind> {
+    let index = p.index().min(255) as u8;
+    Some(match p.kind() {
+        Rs2StreamKind::Color => StreamKind::Color,
+        Rs2StreamKind::Depth => StreamKind::Depth,
+        Rs2StreamKind::Infrared => StreamKind::Infrared(index.max(1)),
+        Rs2StreamKind::Fisheye => StreamKind::Fisheye(index.max(1)),
+        Rs2StreamKind::Pose => StreamKind::Pose,
+        _ => return None,
+    })
+}
+
+pub(crate) fn intrinsics(k: &Rs2Intrinsics) -> Intrinsics {
+    let d = k.distortion();
+    let model = match d.model {
+        Rs2DistortionModel::None => "none",
+        Rs2DistortionModel::BrownConrady => "brown-conrady",
+        Rs2DistortionModel::BrownConradyModified => "modified-brown-conrady",
+        Rs2DistortionModel::BrownConradyInverse => "inverse-brown-conrady",
+        Rs2DistortionModel::FThetaFisheye => "ftheta",
+        Rs2DistortionModel::KannalaBrandt => "kannala-brandt4",
+    };
+    Intrinsics { width: k.width() as u32, height: k.height() as u32, fx: k.fx(), fy: k.fy(), ppx: k.ppx(), ppy: k.ppy(), model, coeffs: d.coeffs }
+}
+
+pub(crate) fn extrinsics(e: &Rs2Extrinsics) -> Extrinsics {
+    Extrinsics { rotation: e.rotation(), translation: e.translation() }
+}
+
+fn metadata(f: &impl FrameEx) -> FrameMetadata {
+    let m = |k| f.metadata(k);
+    FrameMetadata {
+        frame_timestamp_us: m(Rs2FrameMetadata::FrameTimestamp),
+        sensor_timestamp_us: m(Rs2FrameMetadata::SensorTimestamp),
+        time_of_arrival_ms: m(Rs2FrameMetadata::TimeOfArrival),
+        backend_timestamp_ms: m(Rs2FrameMetadata::BackendTimestamp),
+        exposure_us: m(Rs2FrameMetadata::ActualExposure),
+        gain: m(Rs2FrameMetadata::GainLevel),
+        laser_power: m(Rs2FrameMetadata::FrameLaserPower),
+        emitter_mode: m(Rs2FrameMetadata::FrameEmitterMode),
+        actual_fps: m(Rs2FrameMetadata::ActualFps),
+        frame_counter: m(Rs2FrameMetadata::FrameCounter),
+    }
+}
+
+/// The one copy out of the SDK: the frame's pixels into an `Arc<[u8]>` the recorder shares.
+fn video<K>(f: &ImageFrame<K>) -> Option<VideoFrame>
+where
+    ImageFrame<K>: FrameEx,
+{
+    let profile = f.stream_profile();
+    let stream = stream_kind(profile)?;
+    let format = pixel_format(profile.format())?;
+    let (width, height, stride) = (f.width() as u32, f.height() as u32, f.stride() as u32);
+    let len = (stride as usize * height as usize).min(f.get_data_size());
+    // SAFETY: librealsense guarantees `get_data_size` bytes at `get_data` while the frame lives;
+    // `len` is at most that and the slice is copied before `f` is released.
+    let data: Arc<[u8]> = unsafe { std::slice::from_raw_parts(f.get_data() as *const _ as *const u8, len) }.into();
+    Some(VideoFrame {
+        stream,
+        frame_number: f.frame_number(),
+        timestamp_ms: f.timestamp(),
+        domain: domain(f.timestamp_domain()),
+        metadata: metadata(f),
+        width,
+        height,
+        stride,
+        format,
+        data,
+    })
+}
+
+fn confidence(c: RsConfidence) -> Confidence {
+    match c {
+        RsConfidence::Failed => Confidence::Failed,
+        RsConfidence::Low => Confidence::Low,
+        RsConfidence::Medium => Confidence::Medium,
+        RsConfidence::High => Confidence::High,
+    }
+}
+
+fn pose(f: &PoseFrame) -> PoseSample {
+    PoseSample {
+        frame_number: f.frame_number(),
+        timestamp_ms: f.timestamp(),
+        domain: domain(f.timestamp_domain()),
+        metadata: metadata(f),
+        translation: f.translation(),
+        velocity: f.velocity(),
+        acceleration: f.acceleration(),
+        rotation: f.rotation(),
+        angular_velocity: f.angular_velocity(),
+        angular_acceleration: f.angular_acceleration(),
+        tracker: confidence(f.tracker_confidence()),
+        mapper: confidence(f.mapper_confidence()),
+    }
+}
+
+/// Every frame of a frame set, in stream order (colour, depth, IR, fisheye, pose). Frames in a
+/// format the box does not record are left out (`video` returns `None`).
+pub(crate) fn frames(set: &CompositeFrame) -> Vec<Frame> {
+    let mut out = Vec::with_capacity(set.count());
+    out.extend(set.frames_of_type::<ColorFrame>().iter().filter_map(video).map(Frame::Video));
+    out.extend(set.frames_of_type::<DepthFrame>().iter().filter_map(video).map(Frame::Video));
+    out.extend(set.frames_of_type::<InfraredFrame>().iter().filter_map(video).map(Frame::Video));
+    out.extend(set.frames_of_type::<FisheyeFrame>().iter().filter_map(video).map(Frame::Video));
+    out.extend(set.frames_of_type::<PoseFrame>().iter().map(|p| Frame::Pose(pose(p))));
+    out
+}
