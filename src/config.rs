@@ -141,7 +141,8 @@ impl DeviceKind {
         // A D435 frame set is 8 samples (4 images and their camera_info).
         let camera = |fps: f64| 8.0 * fps;
         match self {
-            DeviceKind::D435 => camera(90.0),
+            // Real cameras add one metadata sample per image.
+            DeviceKind::D435 => camera(90.0) * 1.5,
             DeviceKind::SimD435 => camera(match profile { SimProfile::Full => 30.0, SimProfile::Small => 15.0 }),
             DeviceKind::T265 | DeviceKind::SimT265 => 200.0 + 2.0 * 30.0,
             // MTData2 at 400 Hz plus high-rate outputs and raw reads.
@@ -205,6 +206,12 @@ pub struct DeviceConfig {
     /// RTK corrections forwarded to the receiver (kinds `zed-f9p`, `sim-zed-f9p`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub corrections: Option<CorrectionsConfig>,
+    /// `[device.d435]`: streams, resolution, rate and options of a D435 (kind `d435`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub d435: Option<sensorbox_realsense::D435Settings>,
+    /// `[device.t265]`: fisheye streams and mapping options of a T265 (kind `t265`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub t265: Option<sensorbox_realsense::T265Settings>,
 }
 
 /// `[device.corrections]`: where RTCM3 corrections come from; exactly one of `ntrip` and
@@ -358,6 +365,15 @@ impl BoxConfig {
                     return Err(format!("device[{i}].corrections ({:?}): only kinds zed-f9p and sim-zed-f9p take RTK corrections, not {}", d.name, d.kind.as_str()));
                 }
                 c.check(&format!("device[{i}].corrections ({:?})", d.name))?;
+            }
+            if let Some(c) = &d.d435 {
+                if d.kind != DeviceKind::D435 {
+                    return Err(format!("device[{i}].d435 ({:?}): only kind d435 takes a [device.d435] table, not {}", d.name, d.kind.as_str()));
+                }
+                c.check().map_err(|e| format!("device[{i}].d435 ({:?}): {e}", d.name))?;
+            }
+            if d.t265.is_some() && d.kind != DeviceKind::T265 {
+                return Err(format!("device[{i}].t265 ({:?}): only kind t265 takes a [device.t265] table, not {}", d.name, d.kind.as_str()));
             }
         }
         if self.recording.flush_interval_ms == 0 || self.recording.flush_interval_ms > 1000 {

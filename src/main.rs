@@ -76,6 +76,21 @@ enum Command {
         #[command(subcommand)]
         command: CtlCommand,
     },
+    /// Turn librealsense .bag recordings (one per camera) into a session, playback pacing off
+    /// (needs a build with `--features realsense`).
+    ImportBag {
+        /// .bag files; each one's file stem names its device (`cam_front.bag` -> `cam_front`).
+        #[arg(required = true)]
+        bags: Vec<PathBuf>,
+        /// Folder in which the session folder `<YYYYmmdd-HHMMSS>-<name>` is created.
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value = "imported")]
+        name: String,
+        /// Box configuration: devices named as the bags get their mount from it.
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
     /// Run the simulated box through the daemon into a session and show what it recorded.
     Demo {
         #[arg(long, default_value = "out")]
@@ -171,7 +186,27 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Ctl { socket, json, command } => Ok(ctl_cmd(&socket, json, command)),
         Command::Decode(args) => sensorbox::decode::run(args),
         Command::Demo { out, duration, profile, seed } => demo(out, duration, profile, seed),
+        Command::ImportBag { bags, out, name, config } => import_bag(&bags, &out, &name, config.as_deref()),
     }
+}
+
+#[cfg(feature = "realsense")]
+fn import_bag(bags: &[PathBuf], out: &Path, name: &str, config: Option<&Path>) -> Result<ExitCode> {
+    let cfg = config.map(BoxConfig::load).transpose()?;
+    let outcome = sensorbox::devices::realsense::import_bags(bags, out, name, cfg.as_ref())?;
+    for (device, n) in &outcome.samples {
+        println!("{device}: {n} samples");
+    }
+    println!("session: {}", outcome.session_dir.display());
+    Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(not(feature = "realsense"))]
+fn import_bag(_: &[PathBuf], _: &Path, _: &str, _: Option<&Path>) -> Result<ExitCode> {
+    bail!(
+        "this sensorbox was built without RealSense support: build it with `cargo build --release --features realsense` \
+         (needs librealsense2 with pkg-config; tests/setup-realsense.sh builds one, docs/realsense.md explains)"
+    )
 }
 
 /// A session folder (manifest gives nominal rates) or a single MCAP file.

@@ -10,6 +10,7 @@ use crossbeam_channel::bounded;
 use serde_json::{json, Value};
 use tracing::{error, info, warn};
 
+#[cfg(not(feature = "realsense"))]
 use super::device::DeviceError;
 use super::events::Events;
 use super::pipeline::{spawn_device, DeviceRuntime, Factory, WriterCmd};
@@ -69,6 +70,9 @@ fn factory_for(cfg: &DeviceConfig, world: Option<Arc<SimWorld>>) -> Factory {
             simdev::open(&cfg, world.clone().expect("a simulated world exists for sim kinds"))
         }
         DeviceKind::Mti300 | DeviceKind::ZedF9p => crate::devices::open(&cfg),
+        #[cfg(feature = "realsense")]
+        DeviceKind::D435 | DeviceKind::T265 => crate::devices::realsense::open(&cfg),
+        #[cfg(not(feature = "realsense"))]
         DeviceKind::D435 | DeviceKind::T265 => Err(DeviceError::NotBuiltIn {
             device: cfg.name.clone(),
             kind: cfg.kind.as_str().into(),
@@ -83,6 +87,9 @@ impl Daemon {
     pub fn start(config: BoxConfig, config_path: &str, data_root: PathBuf) -> Result<Arc<Daemon>, CommandError> {
         std::fs::create_dir_all(&data_root).map_err(|e| CommandError(format!("cannot create the data root {}: {e}", data_root.display())))?;
         let events = Arc::new(Events::default());
+        // Which librealsense runtime is loaded, and whether it can drive a T265.
+        #[cfg(feature = "realsense")]
+        crate::devices::realsense::log_runtime(&config);
         let needs_world = config.devices.iter().any(|d| d.kind.as_str().starts_with("sim-"));
         let world = needs_world.then(|| {
             let now = HostTime::now();

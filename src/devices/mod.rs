@@ -6,6 +6,7 @@
 
 pub mod corrections;
 pub mod mti300;
+pub mod realsense;
 pub mod zed_f9p;
 
 use std::collections::BTreeMap;

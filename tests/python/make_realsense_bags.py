@@ -34,6 +34,7 @@ CAMERAS = [
     {"name": "cam_b", "serial": "841612070002", "usb": "3.2", "domain": "hardware_clock", "skip_stereo": [10, 11], "skip_color": [20]},
     {"name": "cam_c", "serial": "841612070003", "usb": "2.1", "domain": "system_time", "skip_stereo": [5], "skip_color": []},
 ]
+TOA0 = 1_700_000_000_000.0
 DOMAINS = {
     "global_time": rs.timestamp_domain.global_time,
     "hardware_clock": rs.timestamp_domain.hardware_clock,
@@ -106,6 +107,7 @@ def write_camera(path, cam, args, ci):
     depth_p.register_extrinsics_to(ir2_p, ir2)
     depth_p.register_extrinsics_to(ir1_p, rs.extrinsics())
     firmware = f"5.13.0.{50 + ci}"
+    dev.register_info(rs.camera_info.name, "Intel RealSense D435")
     dev.register_info(rs.camera_info.serial_number, cam["serial"])
     dev.register_info(rs.camera_info.firmware_version, firmware)
     dev.register_info(rs.camera_info.usb_type_descriptor, cam["usb"])
@@ -132,7 +134,8 @@ def write_camera(path, cam, args, ci):
             meta = {
                 "frame_timestamp": int(round(ts * 1000)),
                 "sensor_timestamp": int(round(ts * 1000)) - 500,
-                "time_of_arrival": int(round(ts)) + 3,
+                # Host realtime ms when the frame reached the host (whatever the domain).
+                "time_of_arrival": int(round(TOA0 + 1000.0 * ci + (n - 1) * 1000.0 / fps + phase)) + 3,
                 "actual_exposure": 8000 + n if stream != "color" else 156 + n,
             }
             for key, v in meta.items():
@@ -174,6 +177,7 @@ def write_pose(path, args):
     ps = rs.pose_stream()
     ps.type, ps.index, ps.uid, ps.fps, ps.fmt = rs.stream.pose, 0, 100, 200, rs.format.six_dof
     prof = sensor.add_pose_stream(ps)
+    dev.register_info(rs.camera_info.name, "Intel RealSense T265")
     dev.register_info(rs.camera_info.serial_number, "925122110001")
     dev.register_info(rs.camera_info.firmware_version, "0.2.0.951")
     dev.register_info(rs.camera_info.usb_type_descriptor, "3.1")

@@ -13,6 +13,7 @@
 //!   detection, device discovery and opening by serial, D435 and T265 configuration, and `.bag`
 //!   playback with real-time pacing off.
 
+pub mod description;
 pub mod drops;
 pub mod frame;
 pub mod settings;
@@ -21,6 +22,7 @@ pub mod time;
 #[cfg(feature = "sdk")]
 pub mod sdk;
 
+pub use description::{CameraDescription, StreamDescription};
 pub use drops::{FrameGapCounter, FrameOrder};
 pub use frame::{
     pose_covariance, Confidence, Extrinsics, Frame, FrameMetadata, Intrinsics, PixelFormat, PoseSample, StreamKind, VideoFrame,

@@ -14,7 +14,8 @@ use realsense_sys as sys;
 
 use crate::time::RuntimeVersion;
 
-pub use camera::{Camera, CameraDescription, StreamDescription};
+pub use camera::Camera;
+pub use crate::description::{CameraDescription, StreamDescription};
 
 #[derive(Debug, thiserror::Error)]
 pub enum RsError {

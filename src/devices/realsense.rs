@@ -1,0 +1,721 @@
+//! RealSense cameras (D435, T265) as daemon producers, and `import-bag`, over the driver crate
+//! `sensorbox-realsense`.
+//!
+//! Frames become samples exactly as the simulated cameras' do: the same topics
+//! (`sim::run::camera_topics`: `/<cam>/color/image_raw`, `/<cam>/depth/image_rect_raw`,
+//! `/<cam>/infra1|infra2/image_rect_raw`, `*/camera_info`), frame ids and optical frames
+//! (`stream_pose_in_link`), one `camera_info` per image, frame numbers as sequence numbers (a
+//! gap is a drop), plus a per-camera `/<cam>/metadata` topic (`diagnostic_msgs/DiagnosticStatus`,
+//! one per frame: stream, frame number, timestamp and domain, sensor timestamp, time of
+//! arrival, exposure...). The T265 writes `/<name>/odom/sample`.
+//!
+//! The conversion (description → manifest entry and streams, frames → samples) needs no SDK
+//! and is unit tested here; the producer and `import-bag` need the `realsense` feature.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+use sensorbox_realsense::{pose_covariance, CameraDescription, ClockDomain, Extrinsics, Frame, FrameMetadata, PoseSample, StreamKind, VideoFrame};
+
+use crate::config::DeviceKind;
+use crate::daemon::device::DeviceDescription;
+use crate::geom::{Pose, Quat, Vec3};
+use crate::sample::*;
+use crate::session::manifest::{DeviceInfo, StreamInfo};
+use crate::session::ros2::encode::StaticTransform;
+use crate::session::ros2::Qos;
+use crate::session::writer::StreamDef;
+use crate::sim::run::{camera_topics, stream_pose_in_link};
+use crate::timesync::StampEstimator;
+
+/// Topics and calibration of one image stream.
+#[derive(Debug, Clone)]
+struct ImageTopics {
+    image: StreamId,
+    info: StreamId,
+    frame: Arc<str>,
+    intrinsics: Arc<Intrinsics>,
+    format: PixelFormat,
+}
+
+/// How a camera's frames become samples: topics per stream, stamp estimators, host clock.
+pub struct FrameMapper {
+    name: String,
+    serial: String,
+    images: BTreeMap<StreamKind, ImageTopics>,
+    metadata: StreamId,
+    link: Arc<str>,
+    odom: StreamId,
+    odom_frame: Arc<str>,
+    pose_frame: Arc<str>,
+    stamps: BTreeMap<StreamKind, StampEstimator>,
+    clock: HostClock,
+    /// Frames left out: a timestamp that is no number, a format the box does not record.
+    pub rejected: u64,
+}
+
+/// Where host receive times come from.
+#[derive(Debug, Clone, Copy)]
+pub enum HostClock {
+    /// A live camera: the host clocks, read as the frame set is taken from the SDK.
+    Live,
+    /// A played-back recording: the frame's recorded time of arrival (host realtime ms) when
+    /// the bag has it, else its timestamp when that is on the host clock, else `start` plus
+    /// the time since the first frame. The monotonic reading equals the realtime one (a
+    /// recording keeps no monotonic clock).
+    Replay { start_real_ns: u64, first_ts_ms: Option<f64> },
+}
+
+impl HostClock {
+    fn host(&mut self, ts_ms: f64, domain: ClockDomain, meta: &FrameMetadata) -> Option<HostTime> {
+        match self {
+            HostClock::Live => Some(HostTime::now()),
+            HostClock::Replay { start_real_ns, first_ts_ms } => {
+                let real = match meta.time_of_arrival_ms {
+                    Some(ms) if ms > 0 => ms.checked_mul(1_000_000)?,
+                    _ if domain.is_host_realtime() => sensorbox_realsense::time::timestamp_ns(ts_ms)?,
+                    _ => {
+                        let first = *first_ts_ms.get_or_insert(ts_ms);
+                        *start_real_ns as i64 + sensorbox_realsense::time::timestamp_ns(ts_ms - first)?
+                    }
+                };
+                let real = u64::try_from(real).ok()?;
+                Some(HostTime { mono_ns: real, real_ns: real })
+            }
+        }
+    }
+}
+
+fn device_time(domain: ClockDomain, ts_ms: f64) -> Option<DeviceTime> {
+    let ns = sensorbox_realsense::time::timestamp_ns(ts_ms)?;
+    Some(DeviceTime { domain: if domain.is_host_realtime() { TimeDomain::Host } else { TimeDomain::Device }, ns })
+}
+
+fn intrinsics(k: &sensorbox_realsense::Intrinsics) -> Intrinsics {
+    Intrinsics {
+        width: k.width,
+        height: k.height,
+        fx: k.fx as f64,
+        fy: k.fy as f64,
+        ppx: k.ppx as f64,
+        ppy: k.ppy as f64,
+        model: k.ros_model().into(),
+        coeffs: k.coeffs.iter().map(|&c| c as f64).collect(),
+    }
+}
+
+/// A unit quaternion from a row-major rotation matrix (Shepperd's method, stable for every
+/// rotation).
+fn quat_from_rows(m: [[f64; 3]; 3]) -> Quat {
+    let tr = m[0][0] + m[1][1] + m[2][2];
+    let q = if tr > 0.0 {
+        let s = (tr + 1.0).sqrt() * 2.0;
+        Quat { w: 0.25 * s, x: (m[2][1] - m[1][2]) / s, y: (m[0][2] - m[2][0]) / s, z: (m[1][0] - m[0][1]) / s }
+    } else if m[0][0] > m[1][1] && m[0][0] > m[2][2] {
+        let s = (1.0 + m[0][0] - m[1][1] - m[2][2]).sqrt() * 2.0;
+        Quat { w: (m[2][1] - m[1][2]) / s, x: 0.25 * s, y: (m[0][1] + m[1][0]) / s, z: (m[0][2] + m[2][0]) / s }
+    } else if m[1][1] > m[2][2] {
+        let s = (1.0 + m[1][1] - m[0][0] - m[2][2]).sqrt() * 2.0;
+        Quat { w: (m[0][2] - m[2][0]) / s, x: (m[0][1] + m[1][0]) / s, y: 0.25 * s, z: (m[1][2] + m[2][1]) / s }
+    } else {
+        let s = (1.0 + m[2][2] - m[0][0] - m[1][1]).sqrt() * 2.0;
+        Quat { w: (m[1][0] - m[0][1]) / s, x: (m[0][2] + m[2][0]) / s, y: (m[1][2] + m[2][1]) / s, z: 0.25 * s }
+    };
+    q.normalized()
+}
+
+/// Pose of a stream's optical frame in the depth optical frame, from depth → stream extrinsics
+/// (`p_stream = R p_depth + t`, so the stream frame sits at `-Rᵀ t` with orientation `Rᵀ`).
+fn stream_in_depth(e: &Extrinsics) -> Pose {
+    let inv = e.inverse();
+    Pose::new(Vec3::from_array(inv.translation.map(|x| x as f64)), quat_from_rows(inv.rotation_rows()))
+}
+
+fn stream(topic: &str, ty: &str, qos: Qos, device: &str, frame: &str, rate: f64, domain: TimeDomain) -> (StreamDef, StreamInfo) {
+    (
+        StreamDef::new(topic, ty, qos),
+        StreamInfo { device: device.into(), ros_type: ty.into(), frame_id: frame.into(), nominal_rate_hz: rate, time_domain: domain, messages: 0 },
+    )
+}
+
+fn fmt3(v: [f32; 3]) -> String {
+    format!("[{}, {}, {}]", v[0], v[1], v[2])
+}
+
+impl FrameMapper {
+    /// The manifest entry, streams and frames of a camera, and the mapper for its frames.
+    /// `domains` are the timestamp domains seen in the first frame set (streams not in it are
+    /// declared as device-clock streams).
+    pub fn new(
+        name: &str,
+        kind: DeviceKind,
+        mount: Pose,
+        d: &CameraDescription,
+        domains: &BTreeMap<StreamKind, ClockDomain>,
+        clock: HostClock,
+    ) -> (FrameMapper, DeviceDescription) {
+        let link = format!("{name}_link");
+        let mut frames = vec![StaticTransform { parent: "sb".into(), child: link.clone(), pose: mount }];
+        let mut streams = Vec::new();
+        let mut images = BTreeMap::new();
+        let time_domain = |k: StreamKind| match domains.get(&k) {
+            Some(c) if c.is_host_realtime() => TimeDomain::Host,
+            _ => TimeDomain::Device,
+        };
+        let mut info = DeviceInfo {
+            kind: kind.as_str().into(),
+            model: d.name.clone(),
+            serial: d.serial.clone(),
+            firmware: d.firmware.clone(),
+            files: Vec::new(),
+            extrinsics: mount,
+            intrinsics: BTreeMap::new(),
+            depth_scale: d.depth_scale.map(|s| s as f64),
+            details: BTreeMap::new(),
+            drops_source: 0,
+            drops_queue: 0,
+        };
+        let depth_optical = stream_pose_in_link("depth");
+        let mut set_rate: f64 = 0.0;
+        for s in &d.streams {
+            let rate = s.fps as f64;
+            if s.kind == StreamKind::Pose {
+                continue;
+            }
+            let (Some(format), Some(k)) = (s.format, s.intrinsics.as_ref()) else { continue };
+            let format = match format {
+                sensorbox_realsense::PixelFormat::Rgb8 => PixelFormat::Rgb8,
+                sensorbox_realsense::PixelFormat::Z16 => PixelFormat::Z16,
+                sensorbox_realsense::PixelFormat::Y8 => PixelFormat::Y8,
+            };
+            let sname = s.kind.name();
+            let (image, cinfo) = camera_topics(name, &sname);
+            let frame = format!("{name}_{sname}_optical_frame");
+            // Optical frames in the link from the camera's own extrinsics, the depth frame
+            // placed as the simulated cameras place it.
+            let pose = match d.extrinsics_from_depth.get(&s.kind) {
+                Some(e) if s.kind != StreamKind::Depth => depth_optical.compose(&stream_in_depth(e)),
+                _ => depth_optical,
+            };
+            frames.push(StaticTransform { parent: link.clone(), child: frame.clone(), pose });
+            streams.push(stream(&image, "sensor_msgs/msg/Image", Qos::SensorData, name, &frame, rate, time_domain(s.kind)));
+            streams.push(stream(&cinfo, "sensor_msgs/msg/CameraInfo", Qos::SensorData, name, &frame, rate, time_domain(s.kind)));
+            let k = intrinsics(k);
+            info.intrinsics.insert(sname.clone(), k.clone());
+            set_rate = f64::max(set_rate, rate);
+            images.insert(
+                s.kind,
+                ImageTopics { image: StreamId::new(&image), info: StreamId::new(&cinfo), frame: Arc::from(frame), intrinsics: Arc::new(k), format },
+            );
+        }
+        let odom_frame = format!("{name}_odom_frame");
+        let pose_frame = format!("{name}_pose_frame");
+        let odom = format!("/{name}/odom/sample");
+        if let Some(p) = d.stream(StreamKind::Pose) {
+            // As the simulated T265: the pose frame is the device's mounted frame.
+            frames[0].child = pose_frame.clone();
+            streams.push(stream(&odom, "nav_msgs/msg/Odometry", Qos::Reliable, name, &odom_frame, p.fps as f64, time_domain(StreamKind::Pose)));
+        }
+        let metadata = format!("/{name}/metadata");
+        if set_rate > 0.0 {
+            // One message per image, in bursts of one frame set: nominal at the frame-set rate.
+            streams.push(stream(&metadata, "diagnostic_msgs/msg/DiagnosticStatus", Qos::Reliable, name, &link, set_rate, TimeDomain::Host));
+        }
+        for (k, v) in [
+            ("usb_type", d.usb_type.clone()),
+            ("product_line", d.product_line.clone()),
+            ("product_id", d.product_id.clone()),
+            ("librealsense", d.runtime.to_string()),
+        ] {
+            if !v.is_empty() {
+                info.details.insert(k.into(), v);
+            }
+        }
+        if let Some(e) = &d.depth_to_color {
+            info.details.insert("depth_to_color_rotation".into(), format!("{:?}", e.rotation));
+            info.details.insert("depth_to_color_translation".into(), fmt3(e.translation));
+        }
+        for (k, e) in &d.extrinsics_from_depth {
+            if *k != StreamKind::Color {
+                info.details.insert(format!("depth_to_{}_translation", k.name()), fmt3(e.translation));
+            }
+        }
+        if let Some(p) = &d.playback {
+            info.details.insert("playback".into(), p.display().to_string());
+        }
+        let mapper = FrameMapper {
+            name: name.into(),
+            serial: d.serial.clone(),
+            images,
+            metadata: StreamId::new(&metadata),
+            link: Arc::from(link),
+            odom: StreamId::new(&odom),
+            odom_frame: Arc::from(odom_frame),
+            pose_frame: Arc::from(pose_frame),
+            stamps: BTreeMap::new(),
+            clock,
+            rejected: 0,
+        };
+        (mapper, DeviceDescription { name: name.into(), info, streams, frames })
+    }
+
+    /// Samples of one frame set, in the SDK's order: per image its Image, CameraInfo and
+    /// metadata samples; per pose an Odometry sample.
+    pub fn samples(&mut self, frames: Vec<Frame>) -> Vec<Sample> {
+        let mut out = Vec::with_capacity(frames.len() * 3);
+        for f in frames {
+            let ok = match f {
+                Frame::Video(v) => self.video(v, &mut out),
+                Frame::Pose(p) => self.pose(p, &mut out),
+            };
+            if ok.is_none() {
+                self.rejected += 1;
+            }
+        }
+        out
+    }
+
+    fn stamp(&mut self, kind: StreamKind, dt: DeviceTime, host: HostTime) -> i64 {
+        self.stamps.entry(kind).or_insert_with(|| StampEstimator::new(10.0)).stamp(dt, host.real_ns)
+    }
+
+    fn video(&mut self, v: VideoFrame, out: &mut Vec<Sample>) -> Option<()> {
+        let t = self.images.get(&v.stream)?.clone();
+        let dt = device_time(v.domain, v.timestamp_ms)?;
+        let host = self.clock.host(v.timestamp_ms, v.domain, &v.metadata)?;
+        let stamp_ns = self.stamp(v.stream, dt, host);
+        let seq = v.frame_number;
+        let mut values = vec![
+            ("stream".to_string(), v.stream.name()),
+            ("frame_number".into(), seq.to_string()),
+            ("timestamp_ms".into(), format!("{:.6}", v.timestamp_ms)),
+            ("timestamp_domain".into(), v.domain.as_str().into()),
+        ];
+        values.extend(v.metadata.fields().into_iter().map(|(k, x)| (k.to_string(), x.to_string())));
+        // The pixels move into the sample: the Arc filled by the one copy out of the SDK.
+        let image = Image { width: v.width, height: v.height, format: t.format, step: v.stride, data: v.data };
+        let sample = |stream: &StreamId, frame: &Arc<str>, payload| Sample { stream: stream.clone(), seq, device_time: dt, host_time: host, stamp_ns, frame_id: frame.clone(), payload };
+        out.push(sample(&t.image, &t.frame, Payload::Image(image)));
+        out.push(sample(&t.info, &t.frame, Payload::CameraInfo(t.intrinsics.clone())));
+        let diag = DiagnosticStatus { level: diagnostic_level::OK, name: t.image.to_string(), message: String::new(), hardware_id: self.serial.clone(), values };
+        out.push(sample(&self.metadata, &self.link, Payload::Diagnostic(Arc::new(diag))));
+        Some(())
+    }
+
+    fn pose(&mut self, p: PoseSample, out: &mut Vec<Sample>) -> Option<()> {
+        let dt = device_time(p.domain, p.timestamp_ms)?;
+        let host = self.clock.host(p.timestamp_ms, p.domain, &p.metadata)?;
+        let stamp_ns = self.stamp(StreamKind::Pose, dt, host);
+        let [x, y, z, w] = p.rotation.map(|c| c as f64);
+        let orientation = Quat { w, x, y, z };
+        let v3 = |a: [f32; 3]| Vec3::from_array(a.map(|c| c as f64));
+        let (pose_cov, twist_cov) = pose_covariance(p.tracker, p.mapper);
+        // The SDK gives velocities in the odometry frame; nav_msgs/Odometry's twist is in the
+        // child (pose) frame.
+        let odom = Odometry {
+            child_frame_id: self.pose_frame.clone(),
+            position: v3(p.translation),
+            orientation,
+            pose_cov,
+            linear_velocity: orientation.conj().rotate(v3(p.velocity)),
+            angular_velocity: orientation.conj().rotate(v3(p.angular_velocity)),
+            twist_cov,
+        };
+        out.push(Sample { stream: self.odom.clone(), seq: p.frame_number, device_time: dt, host_time: host, stamp_ns, frame_id: self.odom_frame.clone(), payload: Payload::Odometry(odom) });
+        Some(())
+    }
+
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+}
+
+/// Timestamp domains of the streams in a frame set.
+pub fn domains_of(frames: &[Frame]) -> BTreeMap<StreamKind, ClockDomain> {
+    frames
+        .iter()
+        .map(|f| match f {
+            Frame::Video(v) => (v.stream, v.domain),
+            Frame::Pose(p) => (StreamKind::Pose, p.domain),
+        })
+        .collect()
+}
+
+#[cfg(feature = "realsense")]
+pub use live::*;
+
+/// The SDK side: producers over `sensorbox_realsense::sdk::Camera`, runtime report, import.
+#[cfg(feature = "realsense")]
+mod live {
+    use std::path::{Path, PathBuf};
+    use std::time::Duration;
+
+    use sensorbox_realsense::sdk::{self, Camera, RsError};
+    use tracing::{info, warn};
+
+    use super::*;
+    use crate::config::{BoxConfig, DeviceConfig};
+    use crate::daemon::device::{DeviceError, Producer};
+    use crate::session::manifest::Manifest;
+    use crate::session::recording::{sanitize_name, Recording, RecordingError};
+    use crate::session::writer::{DeviceWriter, WriterError, WriterOptions};
+
+    /// How long `next` waits for a frame set before it reports the camera silent (or lost).
+    const FRAME_TIMEOUT: Duration = Duration::from_secs(2);
+
+    /// Logs the librealsense runtime and whether a T265 can be used; warns when the config has
+    /// a T265 the runtime cannot drive.
+    pub fn log_runtime(config: &BoxConfig) {
+        let has_t265 = config.devices.iter().any(|d| d.kind == DeviceKind::T265);
+        match sdk::runtime_report() {
+            Ok(r) => {
+                info!(runtime = %r.runtime, compiled_for = %r.compiled, t265_supported = r.t265_supported, "librealsense runtime");
+                if has_t265 && !r.t265_supported {
+                    warn!("the config has a T265 but librealsense {} has no T265 support (2.53.1 is the last that has it): the T265 will fail to open", r.runtime);
+                }
+            }
+            Err(e) => warn!("cannot read the librealsense runtime version: {e}"),
+        }
+    }
+
+    fn device_error(name: &str, e: RsError) -> DeviceError {
+        let device = name.to_string();
+        match e {
+            // A camera that is not (yet, or no longer) there: the daemon retries with back-off.
+            RsError::NotConnected { .. } | RsError::NoneConnected(_) | RsError::Lost { .. } => DeviceError::Lost { device, reason: e.to_string() },
+            RsError::Timeout(seconds) => DeviceError::Silent { device, seconds },
+            RsError::EndOfFile => DeviceError::Ended { device },
+            other => DeviceError::Failed { device, reason: other.to_string() },
+        }
+    }
+
+    /// A RealSense camera streaming into the daemon (or into `import-bag`).
+    pub struct RealSenseProducer {
+        camera: Camera,
+        mapper: FrameMapper,
+        desc: DeviceDescription,
+        /// The first frame set, read at open to learn the streams' timestamp domains.
+        pending: Option<Vec<Frame>>,
+        /// Samples converted ahead (the first frame set, by `first_host_time`).
+        converted: Vec<Sample>,
+    }
+
+    impl RealSenseProducer {
+        /// Wraps an open camera: reads its first frame set and builds the description.
+        pub fn from_camera(name: &str, kind: DeviceKind, mount: Pose, mut camera: Camera, clock: HostClock) -> Result<RealSenseProducer, DeviceError> {
+            let first = loop {
+                match camera.next(FRAME_TIMEOUT) {
+                    Ok(f) if f.is_empty() => continue,
+                    Ok(f) => break f,
+                    Err(e) => return Err(device_error(name, e)),
+                }
+            };
+            let (mapper, desc) = FrameMapper::new(name, kind, mount, camera.description(), &domains_of(&first), clock);
+            Ok(RealSenseProducer { camera, mapper, desc, pending: Some(first), converted: Vec::new() })
+        }
+
+        /// Host time of the first frame (for a replayed recording's session start).
+        pub fn first_host_time(&mut self) -> Option<HostTime> {
+            let first = self.pending.take()?;
+            let samples = self.mapper.samples(first);
+            let t = samples.first().map(|s| s.host_time);
+            // Keep the converted samples: `next` returns them first.
+            self.converted = samples;
+            t
+        }
+
+        pub fn camera(&self) -> &Camera {
+            &self.camera
+        }
+    }
+
+    impl Producer for RealSenseProducer {
+        fn describe(&self) -> DeviceDescription {
+            self.desc.clone()
+        }
+
+        fn next(&mut self) -> Result<Vec<Sample>, DeviceError> {
+            if !self.converted.is_empty() {
+                return Ok(std::mem::take(&mut self.converted));
+            }
+            let frames = match self.pending.take() {
+                Some(f) => f,
+                None => self.camera.next(FRAME_TIMEOUT).map_err(|e| device_error(self.mapper.name(), e))?,
+            };
+            Ok(self.mapper.samples(frames))
+        }
+    }
+
+    /// Opens a configured `d435` or `t265`.
+    pub fn open(cfg: &DeviceConfig) -> Result<Box<dyn Producer>, DeviceError> {
+        let serial = cfg.serial.as_deref();
+        let camera = match cfg.kind {
+            DeviceKind::D435 => Camera::open_d435(serial, &cfg.d435.clone().unwrap_or_default()),
+            DeviceKind::T265 => Camera::open_t265(serial, &cfg.t265.clone().unwrap_or_default()),
+            other => {
+                return Err(DeviceError::NotBuiltIn { device: cfg.name.clone(), kind: other.as_str().into(), why: "not a RealSense kind".into() });
+            }
+        }
+        .map_err(|e| device_error(&cfg.name, e))?;
+        Ok(Box::new(RealSenseProducer::from_camera(&cfg.name, cfg.kind, cfg.mount.pose(), camera, HostClock::Live)?))
+    }
+
+    #[derive(Debug, thiserror::Error)]
+    pub enum ImportError {
+        #[error("{0}: {1}")]
+        Open(PathBuf, String),
+        #[error("{0}: {1}")]
+        Device(PathBuf, DeviceError),
+        #[error("two bags give device name {0:?}: rename one")]
+        DuplicateName(String),
+        #[error("nothing to import")]
+        NoBags,
+        #[error(transparent)]
+        Recording(#[from] RecordingError),
+        #[error(transparent)]
+        Writer(#[from] WriterError),
+    }
+
+    /// What an import produced.
+    #[derive(Debug)]
+    pub struct ImportOutcome {
+        pub session_dir: PathBuf,
+        pub manifest: Manifest,
+        /// Per device: samples written.
+        pub samples: BTreeMap<String, u64>,
+    }
+
+    /// `sensorbox import-bag`: librealsense `.bag` recordings (one per camera) into a session
+    /// under `out_root`, through the same camera and conversion code as the live daemon, with
+    /// playback pacing off. Device names are the file stems; a device of that name in `config`
+    /// gives its mount (else the identity). One writer thread per bag.
+    pub fn import_bags(bags: &[PathBuf], out_root: &Path, name: &str, config: Option<&BoxConfig>) -> Result<ImportOutcome, ImportError> {
+        if bags.is_empty() {
+            return Err(ImportError::NoBags);
+        }
+        let mut producers = Vec::new();
+        let mut manifest = Manifest::default();
+        let mut start: Option<HostTime> = None;
+        let now = HostTime::now();
+        for path in bags {
+            let dev_name = sanitize_name(&path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default());
+            if manifest.devices.contains_key(&dev_name) {
+                return Err(ImportError::DuplicateName(dev_name));
+            }
+            let camera = Camera::open_bag(path).map_err(|e| ImportError::Open(path.clone(), e.to_string()))?;
+            let kind = if camera.description().product_line.starts_with('T') || camera.description().stream(StreamKind::Pose).is_some() { DeviceKind::T265 } else { DeviceKind::D435 };
+            let mount = config.and_then(|c| c.devices.iter().find(|d| d.name == dev_name)).map(|d| d.mount.pose()).unwrap_or(Pose::IDENTITY);
+            let clock = HostClock::Replay { start_real_ns: now.real_ns, first_ts_ms: None };
+            let mut p = RealSenseProducer::from_camera(&dev_name, kind, mount, camera, clock).map_err(|e| ImportError::Device(path.clone(), e))?;
+            if let Some(t) = p.first_host_time() {
+                start = Some(start.map_or(t, |s| if t.real_ns < s.real_ns { t } else { s }));
+            }
+            let desc = p.describe();
+            manifest.devices.insert(desc.name.clone(), desc.info.clone());
+            for (def, info) in &desc.streams {
+                manifest.streams.insert(def.topic.clone(), info.clone());
+            }
+            manifest.frames.extend(desc.frames.iter().cloned());
+            producers.push((path.clone(), p, desc));
+        }
+        let start = start.unwrap_or(now);
+        let mut recording = Recording::create(out_root, name, &format!("imported from {} librealsense .bag file(s)", bags.len()), "sensorbox import-bag", start, manifest)?;
+        let opts = config.map(|c| c.recording.writer_options(Default::default())).unwrap_or_else(WriterOptions::default);
+        let dir = recording.dir.clone();
+        let results: Vec<Result<(crate::session::writer::DeviceSummary, u64, u64), ImportError>> = std::thread::scope(|s| {
+            let handles: Vec<_> = producers
+                .into_iter()
+                .map(|(path, mut p, desc)| {
+                    let (dir, opts) = (dir.clone(), opts.clone());
+                    s.spawn(move || {
+                        let defs = desc.streams.iter().map(|(d, _)| d.clone()).collect();
+                        let mut w = DeviceWriter::create(&dir, &desc.name, opts, defs, desc.frames.clone())?;
+                        let (mut n, mut last) = (0u64, 0u64);
+                        loop {
+                            match p.next() {
+                                Ok(samples) => {
+                                    for smp in &samples {
+                                        w.write(smp)?;
+                                        last = last.max(smp.host_time.real_ns);
+                                    }
+                                    n += samples.len() as u64;
+                                }
+                                Err(DeviceError::Ended { .. }) => break,
+                                Err(e) => return Err(ImportError::Device(path, e)),
+                            }
+                        }
+                        if p.mapper.rejected > 0 {
+                            warn!(device = desc.name, frames = p.mapper.rejected, "frames left out (timestamp not a number, or a stream the box does not record)");
+                        }
+                        Ok((w.finish()?, n, last))
+                    })
+                })
+                .collect();
+            handles.into_iter().map(|h| h.join().expect("import thread panicked")).collect()
+        });
+        let mut samples = BTreeMap::new();
+        let mut stop = start.real_ns;
+        let mut first_err = None;
+        for r in results {
+            match r {
+                Ok((summary, n, last)) => {
+                    recording.apply_summary(&summary);
+                    samples.insert(summary.device.clone(), n);
+                    stop = stop.max(last);
+                }
+                Err(e) => {
+                    first_err.get_or_insert(e);
+                }
+            }
+        }
+        let ok = first_err.is_none();
+        let session_dir = recording.dir.clone();
+        let manifest = recording.finish(HostTime { mono_ns: stop, real_ns: stop }, ok)?;
+        if let Some(e) = first_err {
+            return Err(e);
+        }
+        Ok(ImportOutcome { session_dir, manifest, samples })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use sensorbox_realsense::{Confidence, RuntimeVersion, StreamDescription};
+
+    fn description() -> CameraDescription {
+        let k = sensorbox_realsense::Intrinsics { width: 4, height: 2, fx: 3.5, fy: 3.25, ppx: 2.0, ppy: 1.0, model: "brown-conrady", coeffs: [0.1, 0.0, 0.0, 0.0, 0.0] };
+        let (s, c) = (0.02f32.sin(), 0.02f32.cos());
+        let color_ext = Extrinsics { rotation: [c, 0.0, -s, 0.0, 1.0, 0.0, s, 0.0, c], translation: [0.015, 0.0, 0.0] };
+        CameraDescription {
+            name: "Intel RealSense D435".into(),
+            serial: "123".into(),
+            firmware: "5.13.0.50".into(),
+            usb_type: "3.2".into(),
+            product_line: "D400".into(),
+            product_id: "0B07".into(),
+            streams: [StreamKind::Color, StreamKind::Depth]
+                .map(|kind| StreamDescription { kind, format: Some(if kind == StreamKind::Color { sensorbox_realsense::PixelFormat::Rgb8 } else { sensorbox_realsense::PixelFormat::Z16 }), fps: 30, intrinsics: Some(k) })
+                .to_vec(),
+            depth_scale: Some(0.001),
+            depth_to_color: Some(color_ext),
+            extrinsics_from_depth: BTreeMap::from([(StreamKind::Color, color_ext)]),
+            playback: None,
+            runtime: RuntimeVersion { major: 2, minor: 53, patch: 1 },
+        }
+    }
+
+    #[test]
+    fn a_camera_writes_the_simulated_cameras_topics_and_its_own_calibration() {
+        let d = description();
+        let domains = BTreeMap::from([(StreamKind::Depth, ClockDomain::GlobalTime)]);
+        let (mut m, desc) = FrameMapper::new("cam_a", DeviceKind::D435, Pose::IDENTITY, &d, &domains, HostClock::Replay { start_real_ns: 1_000, first_ts_ms: None });
+        let topics: Vec<_> = desc.streams.iter().map(|(s, _)| s.topic.as_str()).collect();
+        assert_eq!(topics, ["/cam_a/color/image_raw", "/cam_a/color/camera_info", "/cam_a/depth/image_rect_raw", "/cam_a/depth/camera_info", "/cam_a/metadata"]);
+        assert_eq!(desc.streams[2].1.time_domain, TimeDomain::Host);
+        assert_eq!(desc.streams[0].1.time_domain, TimeDomain::Device);
+        assert_eq!(desc.info.depth_scale, Some(0.0010000000474974513));
+        assert_eq!(desc.info.intrinsics["depth"].fx, 3.5);
+        assert_eq!(desc.info.details["usb_type"], "3.2");
+        // The colour optical frame is where the extrinsics put it: a depth-frame point p is
+        // R p + t in colour coordinates, so colour-frame point q is at depth_from_color(q).
+        let color = desc.frames.iter().find(|f| f.child == "cam_a_color_optical_frame").unwrap().pose;
+        let depth = desc.frames.iter().find(|f| f.child == "cam_a_depth_optical_frame").unwrap().pose;
+        let p_depth = Vec3::new(0.3, -0.2, 2.0);
+        let e = d.depth_to_color.unwrap();
+        let r = e.rotation_rows();
+        let q = Vec3::new(
+            (0..3).map(|k| r[0][k] * p_depth.to_array()[k]).sum::<f64>() + e.translation[0] as f64,
+            (0..3).map(|k| r[1][k] * p_depth.to_array()[k]).sum::<f64>() + e.translation[1] as f64,
+            (0..3).map(|k| r[2][k] * p_depth.to_array()[k]).sum::<f64>() + e.translation[2] as f64,
+        );
+        let via_color = color.transform_point(q);
+        let via_depth = depth.transform_point(p_depth);
+        assert!((via_color - via_depth).norm() < 1e-6, "{via_color:?} vs {via_depth:?}");
+
+        // A frame: image, camera_info and metadata, the frame number as sequence, the time of
+        // arrival as host time, the pixels shared (not copied) with the sample.
+        let data: Arc<[u8]> = Arc::from(vec![7u8; 16]);
+        let v = VideoFrame {
+            stream: StreamKind::Depth,
+            frame_number: 42,
+            timestamp_ms: 1_700_000_000_033.5,
+            domain: ClockDomain::GlobalTime,
+            metadata: FrameMetadata { time_of_arrival_ms: Some(1_700_000_000_040), sensor_timestamp_us: Some(99), ..Default::default() },
+            width: 4,
+            height: 2,
+            stride: 8,
+            format: sensorbox_realsense::PixelFormat::Z16,
+            data: data.clone(),
+        };
+        let out = m.samples(vec![Frame::Video(v)]);
+        assert_eq!(out.len(), 3);
+        assert!(out.iter().all(|s| s.seq == 42));
+        assert_eq!(out[0].device_time, DeviceTime { domain: TimeDomain::Host, ns: 1_700_000_000_033_500_000 });
+        assert_eq!(out[0].host_time.real_ns, 1_700_000_000_040_000_000);
+        match &out[0].payload {
+            Payload::Image(img) => assert!(Arc::ptr_eq(&img.data, &data) && img.step == 8 && img.format == PixelFormat::Z16),
+            p => panic!("{p:?}"),
+        }
+        match &out[2].payload {
+            Payload::Diagnostic(d) => {
+                assert!(d.values.contains(&("sensor_timestamp_us".into(), "99".into())));
+                assert!(d.values.contains(&("timestamp_domain".into(), "global-time".into())));
+            }
+            p => panic!("{p:?}"),
+        }
+        // A frame of a stream not declared is left out and counted.
+        let mut ir = match &out[0].payload { Payload::Image(_) => VideoFrame { stream: StreamKind::Infrared(1), frame_number: 1, timestamp_ms: 0.0, domain: ClockDomain::HardwareClock, metadata: FrameMetadata::default(), width: 4, height: 2, stride: 4, format: sensorbox_realsense::PixelFormat::Y8, data: Arc::from(vec![0u8; 8]) }, _ => unreachable!() };
+        ir.frame_number = 2;
+        assert!(m.samples(vec![Frame::Video(ir)]).is_empty());
+        assert_eq!(m.rejected, 1);
+    }
+
+    #[test]
+    fn pose_goes_to_odometry_with_confidence_in_the_covariance() {
+        let mut d = description();
+        d.streams = vec![StreamDescription { kind: StreamKind::Pose, format: None, fps: 200, intrinsics: None }];
+        d.depth_to_color = None;
+        d.extrinsics_from_depth.clear();
+        let (mut m, desc) = FrameMapper::new("t265", DeviceKind::T265, Pose::IDENTITY, &d, &BTreeMap::new(), HostClock::Replay { start_real_ns: 5_000_000_000, first_ts_ms: None });
+        assert_eq!(desc.streams.len(), 1);
+        assert_eq!(desc.streams[0].0.topic, "/t265/odom/sample");
+        assert_eq!(desc.frames[0].child, "t265_pose_frame");
+        let a = std::f32::consts::FRAC_PI_2;
+        let p = PoseSample {
+            frame_number: 7,
+            timestamp_ms: 1000.0,
+            domain: ClockDomain::HardwareClock,
+            metadata: FrameMetadata::default(),
+            translation: [1.0, 2.0, 3.0],
+            velocity: [1.0, 0.0, 0.0],
+            acceleration: [0.0; 3],
+            rotation: [0.0, 0.0, (a / 2.0).sin(), (a / 2.0).cos()],
+            angular_velocity: [0.0, 0.0, 0.5],
+            angular_acceleration: [0.0; 3],
+            tracker: Confidence::High,
+            mapper: Confidence::Low,
+        };
+        let mut second = p.clone();
+        second.frame_number = 8;
+        second.timestamp_ms = 1005.0;
+        let out = m.samples(vec![Frame::Pose(p), Frame::Pose(second)]);
+        assert_eq!(out[0].host_time.real_ns, 5_000_000_000);
+        assert_eq!(out[1].host_time.real_ns, 5_005_000_000);
+        assert_eq!(out[0].device_time, DeviceTime { domain: TimeDomain::Device, ns: 1_000_000_000 });
+        let Payload::Odometry(o) = &out[0].payload else { panic!() };
+        assert_eq!(o.position, Vec3::new(1.0, 2.0, 3.0));
+        // Yawed by 90°: odometry-frame +x velocity is -y in the pose frame.
+        assert!((o.linear_velocity - Vec3::new(0.0, -1.0, 0.0)).norm() < 1e-6, "{:?}", o.linear_velocity);
+        assert_eq!(o.pose_cov[0], 1.0); // min(high, low) = low: 0.01 * 10^2
+        assert_eq!(o.twist_cov[0], 0.0001);
+    }
+
+    #[test]
+    fn quaternions_from_matrices_round_trip() {
+        for q in [Quat::from_euler(0.1, -0.4, 2.9), Quat::from_euler(3.0, 0.0, 0.0), Quat::from_euler(0.0, 3.1, 0.0), Quat::from_euler(0.0, 0.0, -3.1)] {
+            let back = quat_from_rows(q.to_matrix());
+            assert!(back.dot(q).abs() > 1.0 - 1e-9, "{q:?} vs {back:?}");
+        }
+    }
+}
