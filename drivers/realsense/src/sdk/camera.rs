@@ -354,11 +354,19 @@ impl Camera {
                     });
                 }
             },
-            Pipe::Bag(p) => match p.wait(timeout).map_err(RsError::Sdk)? {
-                Some(set) => set,
-                None if p.stopped() => return Err(RsError::EndOfFile),
-                None => return Err(RsError::Timeout(self.last_frames.elapsed().as_secs_f64())),
-            },
+            Pipe::Bag(p) => {
+                // Short waits, so the end of the file is noticed at once rather than after a
+                // whole `timeout` (the playback device stops after its last frame).
+                let t0 = Instant::now();
+                loop {
+                    match p.wait(timeout.min(Duration::from_millis(20))).map_err(RsError::Sdk)? {
+                        Some(set) => break set,
+                        None if p.stopped() => return Err(RsError::EndOfFile),
+                        None if t0.elapsed() >= timeout => return Err(RsError::Timeout(self.last_frames.elapsed().as_secs_f64())),
+                        None => continue,
+                    }
+                }
+            }
         };
         self.last_frames = Instant::now();
         let mut frames = convert::frames(&set);

@@ -5,10 +5,11 @@ use std::sync::Arc;
 
 use realsense_rust::base::{Rs2Extrinsics, Rs2Intrinsics};
 use realsense_rust::frame::{
-    ColorFrame, CompositeFrame, Confidence as RsConfidence, DepthFrame, FisheyeFrame, FrameEx, ImageFrame, InfraredFrame, PoseFrame,
+    ColorFrame, CompositeFrame, DepthFrame, FisheyeFrame, FrameEx, ImageFrame, InfraredFrame, PoseFrame,
 };
 use realsense_rust::kind::{Rs2DistortionModel, Rs2Format, Rs2FrameMetadata, Rs2StreamKind, Rs2TimestampDomain};
 use realsense_rust::stream_profile::StreamProfile;
+use realsense_sys as sys;
 
 use crate::frame::{Confidence, Extrinsics, Frame, FrameMetadata, Intrinsics, PixelFormat, PoseSample, StreamKind, VideoFrame};
 use crate::time::ClockDomain;
@@ -102,30 +103,42 @@ where
     })
 }
 
-fn confidence(c: RsConfidence) -> Confidence {
-    match c {
-        RsConfidence::Failed => Confidence::Failed,
-        RsConfidence::Low => Confidence::Low,
-        RsConfidence::Medium => Confidence::Medium,
-        RsConfidence::High => Confidence::High,
-    }
-}
-
-fn pose(f: &PoseFrame) -> PoseSample {
-    PoseSample {
-        frame_number: f.frame_number(),
-        timestamp_ms: f.timestamp(),
-        domain: domain(f.timestamp_domain()),
-        metadata: metadata(f),
-        translation: f.translation(),
-        velocity: f.velocity(),
-        acceleration: f.acceleration(),
-        rotation: f.rotation(),
-        angular_velocity: f.angular_velocity(),
-        angular_acceleration: f.angular_acceleration(),
-        tracker: confidence(f.tracker_confidence()),
-        mapper: confidence(f.mapper_confidence()),
-    }
+/// The pose, read through the C API: realsense-rust 1.3.0's `PoseFrame::mapper_confidence`
+/// returns the *tracker* confidence (it reads `tracker_confidence` in both getters), and both
+/// getters panic on a value outside 0..=3, which a corrupt recording can hold.
+fn pose(f: PoseFrame) -> Option<PoseSample> {
+    let (frame_number, timestamp_ms, domain, metadata) = (f.frame_number(), f.timestamp(), domain(f.timestamp_domain()), metadata(&f));
+    // SAFETY: the frame is ours (taken out of `f`), read once and released once.
+    let data = unsafe {
+        let raw = f.get_owned_raw();
+        let mut pose = std::mem::zeroed::<sys::rs2_pose>();
+        let mut err = std::ptr::null_mut();
+        sys::rs2_pose_frame_get_pose_data(raw.as_ptr(), &mut pose, &mut err);
+        let failed = super::take_error(err);
+        sys::rs2_release_frame(raw.as_ptr());
+        if let Some(e) = failed {
+            tracing::warn!("pose frame {frame_number}: {e}");
+            return None;
+        }
+        pose
+    };
+    let level = |v: u32| (v <= 3).then(|| Confidence::from_level(v));
+    let v3 = |v: sys::rs2_vector| [v.x, v.y, v.z];
+    let q = data.rotation;
+    Some(PoseSample {
+        frame_number,
+        timestamp_ms,
+        domain,
+        metadata,
+        translation: v3(data.translation),
+        velocity: v3(data.velocity),
+        acceleration: v3(data.acceleration),
+        rotation: [q.x, q.y, q.z, q.w],
+        angular_velocity: v3(data.angular_velocity),
+        angular_acceleration: v3(data.angular_acceleration),
+        tracker: level(data.tracker_confidence)?,
+        mapper: level(data.mapper_confidence)?,
+    })
 }
 
 /// Every frame of a frame set, in stream order (colour, depth, IR, fisheye, pose). Frames in a
@@ -136,6 +149,6 @@ pub(crate) fn frames(set: &CompositeFrame) -> Vec<Frame> {
     out.extend(set.frames_of_type::<DepthFrame>().iter().filter_map(video).map(Frame::Video));
     out.extend(set.frames_of_type::<InfraredFrame>().iter().filter_map(video).map(Frame::Video));
     out.extend(set.frames_of_type::<FisheyeFrame>().iter().filter_map(video).map(Frame::Video));
-    out.extend(set.frames_of_type::<PoseFrame>().iter().map(|p| Frame::Pose(pose(p))));
+    out.extend(set.frames_of_type::<PoseFrame>().into_iter().filter_map(pose).map(Frame::Pose));
     out
 }
