@@ -44,6 +44,7 @@ pub struct FrameMapper {
     serial: String,
     images: BTreeMap<StreamKind, ImageTopics>,
     metadata: StreamId,
+    metadata_seq: u64,
     link: Arc<str>,
     odom: StreamId,
     odom_frame: Arc<str>,
@@ -248,6 +249,7 @@ impl FrameMapper {
             serial: d.serial.clone(),
             images,
             metadata: StreamId::new(&metadata),
+            metadata_seq: 0,
             link: Arc::from(link),
             odom: StreamId::new(&odom),
             odom_frame: Arc::from(odom_frame),
@@ -298,7 +300,10 @@ impl FrameMapper {
         out.push(sample(&t.image, &t.frame, Payload::Image(image)));
         out.push(sample(&t.info, &t.frame, Payload::CameraInfo(t.intrinsics.clone())));
         let diag = DiagnosticStatus { level: diagnostic_level::OK, name: t.image.to_string(), message: String::new(), hardware_id: self.serial.clone(), values };
-        out.push(sample(&self.metadata, &self.link, Payload::Diagnostic(Arc::new(diag))));
+        // The metadata topic numbers its own messages (frame numbers of several streams
+        // interleave in it and are in the values), so its sequence never shows false drops.
+        self.metadata_seq += 1;
+        out.push(Sample { seq: self.metadata_seq, ..sample(&self.metadata, &self.link, Payload::Diagnostic(Arc::new(diag))) });
         Some(())
     }
 
@@ -650,7 +655,7 @@ mod tests {
         };
         let out = m.samples(vec![Frame::Video(v)]);
         assert_eq!(out.len(), 3);
-        assert!(out.iter().all(|s| s.seq == 42));
+        assert!(out[..2].iter().all(|s| s.seq == 42) && out[2].seq == 1);
         assert_eq!(out[0].device_time, DeviceTime { domain: TimeDomain::Host, ns: 1_700_000_000_033_500_000 });
         assert_eq!(out[0].host_time.real_ns, 1_700_000_000_040_000_000);
         match &out[0].payload {
