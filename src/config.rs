@@ -470,6 +470,22 @@ mod tests {
         let e = BoxConfig::parse(text, Path::new("y.toml")).unwrap_err().to_string();
         assert!(e.contains("used twice"), "{e}");
     }
+
+    #[test]
+    fn realsense_tables_are_checked_and_name_the_key() {
+        let parse = |extra: &str, kind: &str| BoxConfig::parse(&format!("[[device]]\nname = \"c\"\nkind = \"{kind}\"\n{extra}"), Path::new("r.toml"));
+        let ok = parse("[device.d435]\nfps = 15\nemitter = false\n", "d435").unwrap();
+        let d = ok.devices[0].d435.as_ref().unwrap();
+        assert_eq!((d.width, d.height, d.fps, d.emitter), (848, 480, 15, Some(false)));
+        let e = parse("[device.d435]\nfps = 25\n", "d435").unwrap_err().to_string();
+        assert!(e.contains("device[0].d435") && e.contains("fps 25"), "{e}");
+        let e = parse("[device.d435]\nlaserpower = 1.0\n", "d435").unwrap_err().to_string();
+        assert!(e.contains("laserpower"), "{e}");
+        let e = parse("[device.d435]\n", "mti300").unwrap_err().to_string();
+        assert!(e.contains("only kind d435"), "{e}");
+        let e = parse("[device.t265]\nmapping = true\n", "d435").unwrap_err().to_string();
+        assert!(e.contains("only kind t265"), "{e}");
+    }
 }
 
 #[cfg(test)]
