@@ -28,7 +28,7 @@ fn cpu_seconds() -> f64 {
 }
 
 /// (frames, span of the recording in s) of one bag played through the SDK only.
-fn play(path: &PathBuf) -> (u64, f64) {
+fn play(path: &std::path::Path) -> (u64, f64) {
     let mut cam = Camera::open_bag(path).expect("open bag");
     let (mut n, mut first, mut last) = (0u64, f64::MAX, f64::MIN);
     loop {

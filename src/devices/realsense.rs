@@ -363,7 +363,7 @@ mod live {
     use crate::daemon::device::{DeviceError, Producer};
     use crate::session::manifest::Manifest;
     use crate::session::recording::{sanitize_name, Recording, RecordingError};
-    use crate::session::writer::{DeviceWriter, WriterError, WriterOptions};
+    use crate::session::writer::{DeviceWriter, WriterError};
 
     /// How long `next` waits for a frame set before it reports the camera silent (or lost).
     const FRAME_TIMEOUT: Duration = Duration::from_secs(2);
@@ -525,7 +525,7 @@ mod live {
         }
         let start = start.unwrap_or(now);
         let mut recording = Recording::create(out_root, name, &format!("imported from {} librealsense .bag file(s)", bags.len()), "sensorbox import-bag", start, manifest)?;
-        let opts = config.map(|c| c.recording.writer_options(Default::default())).unwrap_or_else(WriterOptions::default);
+        let opts = config.map(|c| c.recording.writer_options(Default::default())).unwrap_or_default();
         let dir = recording.dir.clone();
         let results: Vec<Result<(crate::session::writer::DeviceSummary, u64, u64), ImportError>> = std::thread::scope(|s| {
             let handles: Vec<_> = producers

@@ -212,6 +212,23 @@ fn a_missing_or_broken_bag_is_an_error_naming_the_file() {
     assert!(shim::calls() >= 1, "opening the garbage bag went through the shim");
 }
 
+#[test]
+fn a_t265_on_a_runtime_without_t265_support_is_a_clear_error() {
+    let runtime = sdk::runtime_version().unwrap();
+    match Camera::open_t265(Some("925122110001"), &Default::default()) {
+        Err(RsError::T265Unsupported(v)) => {
+            assert!(!runtime.t265_supported());
+            assert_eq!(v, runtime);
+            let text = RsError::T265Unsupported(v).to_string();
+            assert!(text.contains("2.53") && text.contains(&runtime.to_string()), "{text}");
+        }
+        // 2.53.x can drive one; none is connected here (or this is the NUC).
+        Err(RsError::NotConnected { serial, .. }) => assert!(runtime.t265_supported() && serial == "925122110001"),
+        Err(e) => panic!("{e}"),
+        Ok(_) => assert!(runtime.t265_supported(), "a T265 opened on {runtime}"),
+    }
+}
+
 /// Real hardware, on the NUC: `cargo test -p sensorbox-realsense --features sdk -- --ignored`
 /// with the cameras plugged in (RS_D435_SERIALS=a,b,c RS_T265_SERIAL=x optional).
 #[test]
