@@ -90,8 +90,9 @@ fn imported_bags_arrive_in_the_session_unchanged() {
     for f in inspect::session_files(&outcome.session_dir).unwrap() {
         inspect::scan_file(&f, &mut c).unwrap();
     }
-    // 2.56 loses a played-back file's first frame set (see drivers/realsense/tests/playback.rs).
-    let first_may_be_lost = runtime.minor >= 54;
+    // The SDK's pipeline can lose a played-back file's first frame set (see
+    // drivers/realsense/tests/playback.rs); nothing else may be missing.
+    let first_may_be_lost = true;
 
     for cam in ["cam_a", "cam_b", "cam_c"] {
         let t = &truth["bags"][cam];

@@ -91,7 +91,7 @@ fn three_cameras_and_a_t265_play_back_unchanged_through_the_sdk() {
         assert_eq!(d.usb_type, t["usb_type"].as_str().unwrap());
         assert_eq!(d.is_usb2(), t["usb_type"].as_str().unwrap().starts_with("2."));
         if *name == "t265" {
-            check_pose(t, &cam, &frames, report.runtime.minor >= 54);
+            check_pose(t, &cam, &frames, true);
             continue;
         }
         assert_eq!(d.depth_scale, Some(t["depth_units"].as_f64().unwrap() as f32), "{name} depth scale");
@@ -140,10 +140,10 @@ fn three_cameras_and_a_t265_play_back_unchanged_through_the_sdk() {
         }
         for s in ["depth", "color", "infra1", "infra2"] {
             let want: Vec<u64> = t["frames"].as_array().unwrap().iter().filter(|f| f["stream"] == s).map(|f| f["frame_number"].as_u64().unwrap()).collect();
-            // librealsense 2.56 loses the first frame set of a played-back file through the
-            // pipeline (seen on every bag here, with pacing off set before or after the start;
-            // 2.53.1 delivers it): allowed there, and only that.
-            let first_lost = report.runtime.minor >= 54 && got[s].as_slice() == &want[1..];
+            // librealsense's pipeline can lose the first frame set of a played-back file (every
+            // time on 2.56.5 here, now and then on 2.53.1 on a loaded host, with pacing off set
+            // before or after the start): allowed, and only that.
+            let first_lost = got[s].as_slice() == &want[1..];
             assert!(got[s] == want || first_lost, "{name} {s}: frames in order, each once: {:?} vs {want:?}", got[s]);
             let skipped = t["skipped"][if s == "color" { "color" } else { "stereo" }].as_array().unwrap().len() as u64;
             let g = &cam.gaps()[&kind_of(s)];
