@@ -230,7 +230,8 @@ impl DeviceKind {
         // A D435 frame set is 8 samples (4 images and their camera_info).
         let camera = |fps: f64| 8.0 * fps;
         match self {
-            DeviceKind::D435 => camera(90.0),
+            // Real cameras add one metadata sample per image.
+            DeviceKind::D435 => camera(90.0) * 1.5,
             DeviceKind::SimD435 => camera(match profile { SimProfile::Full => 30.0, SimProfile::Small => 15.0 }),
             DeviceKind::T265 | DeviceKind::SimT265 => 200.0 + 2.0 * 30.0,
             // MTData2 at 400 Hz plus high-rate outputs and raw reads.
@@ -294,6 +295,12 @@ pub struct DeviceConfig {
     /// RTK corrections forwarded to the receiver (kinds `zed-f9p`, `sim-zed-f9p`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub corrections: Option<CorrectionsConfig>,
+    /// `[device.d435]`: streams, resolution, rate and options of a D435 (kind `d435`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub d435: Option<sensorbox_realsense::D435Settings>,
+    /// `[device.t265]`: fisheye streams and mapping options of a T265 (kind `t265`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub t265: Option<sensorbox_realsense::T265Settings>,
 }
 
 /// `[device.corrections]`: where RTCM3 corrections come from; exactly one of `ntrip` and
@@ -448,6 +455,15 @@ impl BoxConfig {
                 }
                 c.check(&format!("device[{i}].corrections ({:?})", d.name))?;
             }
+            if let Some(c) = &d.d435 {
+                if d.kind != DeviceKind::D435 {
+                    return Err(format!("device[{i}].d435 ({:?}): only kind d435 takes a [device.d435] table, not {}", d.name, d.kind.as_str()));
+                }
+                c.check().map_err(|e| format!("device[{i}].d435 ({:?}): {e}", d.name))?;
+            }
+            if d.t265.is_some() && d.kind != DeviceKind::T265 {
+                return Err(format!("device[{i}].t265 ({:?}): only kind t265 takes a [device.t265] table, not {}", d.name, d.kind.as_str()));
+            }
         }
         self.console.check()?;
         if self.recording.flush_interval_ms == 0 || self.recording.flush_interval_ms > 1000 {
@@ -563,6 +579,22 @@ mod tests {
         let text = "[[device]]\nname = \"a\"\nkind = \"sim-t265\"\n[[device]]\nname = \"a\"\nkind = \"sim-mti300\"\n";
         let e = BoxConfig::parse(text, Path::new("y.toml")).unwrap_err().to_string();
         assert!(e.contains("used twice"), "{e}");
+    }
+
+    #[test]
+    fn realsense_tables_are_checked_and_name_the_key() {
+        let parse = |extra: &str, kind: &str| BoxConfig::parse(&format!("[[device]]\nname = \"c\"\nkind = \"{kind}\"\n{extra}"), Path::new("r.toml"));
+        let ok = parse("[device.d435]\nfps = 15\nemitter = false\n", "d435").unwrap();
+        let d = ok.devices[0].d435.as_ref().unwrap();
+        assert_eq!((d.width, d.height, d.fps, d.emitter), (848, 480, 15, Some(false)));
+        let e = parse("[device.d435]\nfps = 25\n", "d435").unwrap_err().to_string();
+        assert!(e.contains("device[0].d435") && e.contains("fps 25"), "{e}");
+        let e = parse("[device.d435]\nlaserpower = 1.0\n", "d435").unwrap_err().to_string();
+        assert!(e.contains("laserpower"), "{e}");
+        let e = parse("[device.d435]\n", "mti300").unwrap_err().to_string();
+        assert!(e.contains("only kind d435"), "{e}");
+        let e = parse("[device.t265]\nmapping = true\n", "d435").unwrap_err().to_string();
+        assert!(e.contains("only kind t265"), "{e}");
     }
 }
 

@@ -124,6 +124,21 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Turn librealsense .bag recordings (one per camera) into a session, playback pacing off
+    /// (needs a build with `--features realsense`).
+    ImportBag {
+        /// .bag files; each one's file stem names its device (`cam_front.bag` -> `cam_front`).
+        #[arg(required = true)]
+        bags: Vec<PathBuf>,
+        /// Folder in which the session folder `<YYYYmmdd-HHMMSS>-<name>` is created.
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value = "imported")]
+        name: String,
+        /// Box configuration: devices named as the bags get their mount from it.
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
     /// Run the simulated box through the daemon into a session and show what it recorded.
     Demo {
         #[arg(long, default_value = "out")]
@@ -245,6 +260,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Export { session, out, formats, streams, sync, frame, trajectory, threads, json } => {
             export_cmd(&session, out, &formats, streams, &sync, frame, trajectory, threads, json)
         }
+        Command::ImportBag { bags, out, name, config } => import_bag(&bags, &out, &name, config.as_deref()),
     }
 }
 
@@ -307,6 +323,25 @@ fn export_cmd(
         print!("{}", report.to_text());
     }
     Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(feature = "realsense")]
+fn import_bag(bags: &[PathBuf], out: &Path, name: &str, config: Option<&Path>) -> Result<ExitCode> {
+    let cfg = config.map(BoxConfig::load).transpose()?;
+    let outcome = sensorbox::devices::realsense::import_bags(bags, out, name, cfg.as_ref())?;
+    for (device, n) in &outcome.samples {
+        println!("{device}: {n} samples");
+    }
+    println!("session: {}", outcome.session_dir.display());
+    Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(not(feature = "realsense"))]
+fn import_bag(_: &[PathBuf], _: &Path, _: &str, _: Option<&Path>) -> Result<ExitCode> {
+    bail!(
+        "this sensorbox was built without RealSense support: build it with `cargo build --release --features realsense` \
+         (needs librealsense2 with pkg-config; tests/setup-realsense.sh builds one, docs/realsense.md explains)"
+    )
 }
 
 /// A session folder (manifest gives nominal rates) or a single MCAP file.
