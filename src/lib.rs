@@ -17,3 +17,4 @@ pub mod ctl;
 pub mod devices;
 pub mod decode;
 pub mod reader;
+pub mod mapping;

@@ -76,6 +76,12 @@ enum Command {
         #[command(subcommand)]
         command: CtlCommand,
     },
+    /// The multi-view map of a session: depth of every camera in `w`, coloured, voxel-merged;
+    /// PLY, LAS, optional PCD and top-view renders (RGB, GRVI, elevation). See docs/mapping.md.
+    Map(MapArgs),
+    /// Mesh a map (PLY): Poisson-disk sampling, normals, Ball Pivoting, colours and texture;
+    /// OBJ + MTL + PNG and a PLY mesh, optionally a Gazebo model folder.
+    Mesh(MeshArgs),
     /// Run the simulated box through the daemon into a session and show what it recorded.
     Demo {
         #[arg(long, default_value = "out")]
@@ -87,6 +93,52 @@ enum Command {
         #[arg(long, default_value_t = 1)]
         seed: u64,
     },
+}
+
+#[derive(clap::Args)]
+struct MapArgs {
+    session: PathBuf,
+    #[arg(long)]
+    out: PathBuf,
+    /// Voxel size, metres (the paper: 0.01).
+    #[arg(long, default_value_t = 0.01)]
+    voxel: f64,
+    /// Camera devices to use (comma list; default all with depth and colour).
+    #[arg(long, value_delimiter = ',')]
+    cameras: Vec<String>,
+    /// Depth range kept, metres, MIN..MAX.
+    #[arg(long, default_value = "0.3..3.0")]
+    range: String,
+    /// Use every N-th depth frame of each camera.
+    #[arg(long, default_value_t = 1)]
+    every: u32,
+    /// Where the box poses come from: the fused trajectory (`sensorbox fuse`), GNSS position
+    /// with IMU orientation, or the simulator's truth.
+    #[arg(long, value_enum, default_value = "eif")]
+    poses: sensorbox::mapping::poses::PoseSource,
+    /// Also write map.pcd (PCL).
+    #[arg(long)]
+    pcd: bool,
+    /// Memory budget of the voxel grid, GiB.
+    #[arg(long, default_value_t = 3.0)]
+    max_memory_gb: f64,
+}
+
+#[derive(clap::Args)]
+struct MeshArgs {
+    /// A map PLY (as `sensorbox map` writes).
+    map: PathBuf,
+    #[arg(long)]
+    out: PathBuf,
+    /// Also write a Gazebo model folder of this name.
+    #[arg(long)]
+    gazebo: Option<String>,
+    /// Poisson-disk sample radius, metres (default: 1.5 x the map's mean point spacing).
+    #[arg(long)]
+    sample_radius: Option<f64>,
+    /// Ball-Pivoting radii, metres, comma list (default: 1.5, 3 and 6 x the sample spacing).
+    #[arg(long, value_delimiter = ',')]
+    radii: Vec<f64>,
 }
 
 #[derive(Subcommand)]
@@ -171,7 +223,45 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Ctl { socket, json, command } => Ok(ctl_cmd(&socket, json, command)),
         Command::Decode(args) => sensorbox::decode::run(args),
         Command::Demo { out, duration, profile, seed } => demo(out, duration, profile, seed),
+        Command::Map(args) => map_cmd(&args),
+        Command::Mesh(args) => mesh_cmd(&args),
     }
+}
+
+fn parse_range(s: &str) -> Result<(f64, f64)> {
+    let (a, b) = s.split_once("..").ok_or_else(|| anyhow::anyhow!("--range {s:?}: expected MIN..MAX in metres"))?;
+    let p = |x: &str| x.trim().parse::<f64>().map_err(|_| anyhow::anyhow!("--range {s:?}: {x:?} is not a number"));
+    Ok((p(a)?, p(b)?))
+}
+
+fn map_cmd(a: &MapArgs) -> Result<ExitCode> {
+    use sensorbox::mapping::build::{build_map, write_map, MapOptions};
+    let (min_range_m, max_range_m) = parse_range(&a.range)?;
+    if !(a.max_memory_gb.is_finite() && a.max_memory_gb > 0.0) {
+        bail!("--max-memory-gb {}: must be positive", a.max_memory_gb);
+    }
+    if a.every == 0 {
+        bail!("--every 0: must be at least 1");
+    }
+    let opts = MapOptions {
+        voxel_m: a.voxel,
+        cameras: a.cameras.clone(),
+        min_range_m,
+        max_range_m,
+        every: a.every,
+        poses: a.poses,
+        memory_budget: (a.max_memory_gb * (1u64 << 30) as f64) as usize,
+        ..MapOptions::default()
+    };
+    let (cloud, poses, mut report) = build_map(&a.session, &opts)?;
+    write_map(&a.out, &cloud, &poses, &mut report, a.pcd)?;
+    println!("map: {} voxels from {} points ({} poses) in {}", report.voxels, report.points_in, report.poses, a.out.display());
+    Ok(ExitCode::SUCCESS)
+}
+
+fn mesh_cmd(a: &MeshArgs) -> Result<ExitCode> {
+    let _ = a;
+    bail!("mesh: not built yet")
 }
 
 /// A session folder (manifest gives nominal rates) or a single MCAP file.

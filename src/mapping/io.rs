@@ -1,0 +1,405 @@
+//! Map files: binary PLY (write and read back), LAS 1.4 (point format 7, UTM with its CRS as
+//! a WKT VLR, GRVI and height as extra bytes) and PCD v0.7. Layouts are written by hand: each
+//! is a header and fixed-size records (reference notes §5.2).
+
+use std::io::{BufWriter, Read, Write};
+use std::path::{Path, PathBuf};
+
+use crate::geodesy::EnuFrame;
+
+use super::cloud::MapCloud;
+use super::utm::UtmZone;
+
+#[derive(Debug, thiserror::Error)]
+pub enum MapIoError {
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: not a PLY file this reader handles: {reason}")]
+    Ply { path: PathBuf, reason: String },
+}
+
+fn io(path: &Path) -> impl Fn(std::io::Error) -> MapIoError + '_ {
+    move |source| MapIoError::Io { path: path.to_path_buf(), source }
+}
+
+fn create(path: &Path) -> Result<BufWriter<std::fs::File>, MapIoError> {
+    Ok(BufWriter::with_capacity(1 << 20, std::fs::File::create(path).map_err(io(path))?))
+}
+
+/// Binary little-endian PLY: float x y z (metres in `w`, ENU from `origin`), uchar red green
+/// blue, float scalar_GRVI, float scalar_height (CloudCompare turns `scalar_*` into scalar
+/// fields). The origin is in the comments.
+pub fn write_ply(path: &Path, cloud: &MapCloud, origin: &EnuFrame) -> Result<(), MapIoError> {
+    let mut w = create(path)?;
+    let header = format!(
+        "ply\nformat binary_little_endian 1.0\ncomment sensorbox map: x y z in metres, East-North-Up\ncomment enu_origin lat_deg {:.9} lon_deg {:.9} height_m {:.4}\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nproperty float scalar_GRVI\nproperty float scalar_height\nend_header\n",
+        origin.lat_deg, origin.lon_deg, origin.height_m, cloud.len()
+    );
+    let e = io(path);
+    w.write_all(header.as_bytes()).map_err(&e)?;
+    let mut rec = [0u8; 23];
+    for i in 0..cloud.len() {
+        let p = cloud.positions[i];
+        for k in 0..3 {
+            rec[4 * k..4 * k + 4].copy_from_slice(&p[k].to_le_bytes());
+        }
+        rec[12..15].copy_from_slice(&cloud.rgb[i]);
+        rec[15..19].copy_from_slice(&cloud.grvi[i].to_le_bytes());
+        rec[19..23].copy_from_slice(&cloud.height[i].to_le_bytes());
+        w.write_all(&rec).map_err(&e)?;
+    }
+    w.flush().map_err(&e)
+}
+
+/// A point cloud read from a PLY file: positions, colours when present, the ENU origin when
+/// the file names one.
+#[derive(Debug, Clone, Default)]
+pub struct PlyCloud {
+    pub positions: Vec<[f32; 3]>,
+    pub rgb: Option<Vec<[u8; 3]>>,
+    pub origin: Option<EnuFrame>,
+}
+
+/// Reads the vertex element of a binary little-endian or ASCII PLY file (any property list;
+/// x, y, z required; red, green, blue used when present). Faces and other elements after the
+/// vertices are ignored.
+pub fn read_ply(path: &Path) -> Result<PlyCloud, MapIoError> {
+    let mut bytes = Vec::new();
+    std::fs::File::open(path).and_then(|mut f| f.read_to_end(&mut bytes)).map_err(io(path))?;
+    parse_ply(&bytes).map_err(|reason| MapIoError::Ply { path: path.to_path_buf(), reason })
+}
+
+fn type_size(t: &str) -> Option<usize> {
+    Some(match t {
+        "char" | "uchar" | "int8" | "uint8" => 1,
+        "short" | "ushort" | "int16" | "uint16" => 2,
+        "int" | "uint" | "float" | "int32" | "uint32" | "float32" => 4,
+        "double" | "float64" => 8,
+        _ => return None,
+    })
+}
+
+fn read_scalar(t: &str, b: &[u8]) -> f64 {
+    match t {
+        "char" | "int8" => b[0] as i8 as f64,
+        "uchar" | "uint8" => b[0] as f64,
+        "short" | "int16" => i16::from_le_bytes([b[0], b[1]]) as f64,
+        "ushort" | "uint16" => u16::from_le_bytes([b[0], b[1]]) as f64,
+        "int" | "int32" => i32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64,
+        "uint" | "uint32" => u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64,
+        "float" | "float32" => f32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64,
+        _ => f64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]),
+    }
+}
+
+/// The parser behind [`read_ply`], on bytes (fuzzed).
+pub fn parse_ply(bytes: &[u8]) -> Result<PlyCloud, String> {
+    let end = bytes.windows(11).position(|w| w == b"end_header\n").ok_or("no end_header line")? + 11;
+    let header = std::str::from_utf8(&bytes[..end]).map_err(|_| "header is not text")?;
+    let mut lines = header.lines();
+    if lines.next() != Some("ply") {
+        return Err("does not start with 'ply'".into());
+    }
+    let mut format = None;
+    let mut vertices: Option<usize> = None;
+    let mut in_vertex = false;
+    let mut props: Vec<(String, String)> = Vec::new();
+    let mut origin = None;
+    for line in lines {
+        let t: Vec<&str> = line.split_whitespace().collect();
+        match t.as_slice() {
+            ["format", f, _] => format = Some(f.to_string()),
+            ["comment", "enu_origin", "lat_deg", a, "lon_deg", b, "height_m", c] => {
+                if let (Ok(a), Ok(b), Ok(c)) = (a.parse(), b.parse(), c.parse()) {
+                    origin = Some(EnuFrame::new(a, b, c));
+                }
+            }
+            ["element", name, n] => {
+                in_vertex = *name == "vertex";
+                if in_vertex {
+                    if vertices.is_some() {
+                        return Err("two vertex elements".into());
+                    }
+                    vertices = Some(n.parse().map_err(|_| format!("bad vertex count {n:?}"))?);
+                } else if vertices.is_none() {
+                    return Err(format!("element {name} before the vertices is not supported"));
+                }
+            }
+            ["property", "list", ..] if in_vertex => return Err("list property in the vertex element".into()),
+            ["property", ty, name] if in_vertex => {
+                type_size(ty).ok_or_else(|| format!("unknown property type {ty:?}"))?;
+                props.push((ty.to_string(), name.to_string()));
+            }
+            _ => {}
+        }
+    }
+    let n = vertices.ok_or("no vertex element")?;
+    let find = |name: &str| props.iter().position(|p| p.1 == name);
+    let (ix, iy, iz) = match (find("x"), find("y"), find("z")) {
+        (Some(a), Some(b), Some(c)) => (a, b, c),
+        _ => return Err("vertices lack x, y or z".into()),
+    };
+    let colour = match (find("red"), find("green"), find("blue")) {
+        (Some(a), Some(b), Some(c)) => Some([a, b, c]),
+        _ => None,
+    };
+    let body = &bytes[end..];
+    let mut positions = Vec::with_capacity(n.min(body.len()));
+    let mut rgb = colour.map(|_| Vec::with_capacity(n.min(body.len())));
+    match format.as_deref() {
+        Some("binary_little_endian") => {
+            let offsets: Vec<usize> = props.iter().scan(0, |o, p| {
+                let at = *o;
+                *o += type_size(&p.0).unwrap_or(0);
+                Some(at)
+            }).collect();
+            let stride: usize = props.iter().map(|p| type_size(&p.0).unwrap_or(0)).sum();
+            let need = n.checked_mul(stride).ok_or("vertex count overflows")?;
+            if body.len() < need {
+                return Err(format!("{n} vertices of {stride} bytes need {need} bytes, the file has {}", body.len()));
+            }
+            for r in body[..need].chunks_exact(stride.max(1)) {
+                let g = |i: usize| read_scalar(&props[i].0, &r[offsets[i]..]);
+                positions.push([g(ix) as f32, g(iy) as f32, g(iz) as f32]);
+                if let (Some(c), Some(out)) = (colour, rgb.as_mut()) {
+                    out.push(c.map(|i| g(i).clamp(0.0, 255.0) as u8));
+                }
+            }
+        }
+        Some("ascii") => {
+            let text = std::str::from_utf8(body).map_err(|_| "ascii body is not text")?;
+            for (k, line) in text.lines().take(n).enumerate() {
+                let v: Vec<f64> = line.split_whitespace().map(|s| s.parse::<f64>()).collect::<Result<_, _>>().map_err(|_| format!("vertex {k}: not numbers"))?;
+                if v.len() < props.len() {
+                    return Err(format!("vertex {k}: {} values for {} properties", v.len(), props.len()));
+                }
+                positions.push([v[ix] as f32, v[iy] as f32, v[iz] as f32]);
+                if let (Some(c), Some(out)) = (colour, rgb.as_mut()) {
+                    out.push(c.map(|i| v[i].clamp(0.0, 255.0) as u8));
+                }
+            }
+            if positions.len() < n {
+                return Err(format!("{} of {n} vertices present", positions.len()));
+            }
+        }
+        other => return Err(format!("format {other:?} (binary_little_endian or ascii only)")),
+    }
+    Ok(PlyCloud { positions, rgb, origin })
+}
+
+/// LAS 1.4, point data record format 7 (x y z as scaled int32, RGB as u16) plus two extra
+/// bytes fields (float GRVI, float height_above_ground). Coordinates are UTM in the zone of
+/// the origin, heights ellipsoidal, 1 mm scale; the CRS is an OGC WKT VLR (global encoding
+/// bit 4), as LAS 1.4 requires for formats 6-10.
+pub fn write_las(path: &Path, cloud: &MapCloud, origin: &EnuFrame) -> Result<UtmZone, MapIoError> {
+    let zone = UtmZone::of(origin.lat_deg, origin.lon_deg);
+    let (oe, on) = zone.project(origin.lat_deg, origin.lon_deg);
+    let geo: Vec<[f64; 3]> = {
+        use rayon::prelude::*;
+        cloud
+            .positions
+            .par_iter()
+            .map(|p| {
+                let (lat, lon, h) = origin.to_geodetic(crate::geom::Vec3::new(p[0] as f64, p[1] as f64, p[2] as f64));
+                let (e, n) = zone.project(lat, lon);
+                [e, n, h]
+            })
+            .collect()
+    };
+    let scale = 0.001f64;
+    let offset = [(oe / 1000.0).round() * 1000.0, (on / 1000.0).round() * 1000.0, origin.height_m.round()];
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for g in &geo {
+        for k in 0..3 {
+            lo[k] = lo[k].min(g[k]);
+            hi[k] = hi[k].max(g[k]);
+        }
+    }
+    if geo.is_empty() {
+        lo = offset;
+        hi = offset;
+    }
+    let wkt = {
+        let mut b = zone.wkt().into_bytes();
+        b.push(0);
+        b
+    };
+    let mut extra = Vec::new();
+    for (name, desc) in [("GRVI", "(G-R)/(G+R) of the mean colour"), ("height_above_ground", "metres above the ground estimate")] {
+        let mut d = [0u8; 192];
+        d[2] = 9; // float
+        d[4..4 + name.len()].copy_from_slice(name.as_bytes());
+        d[160..160 + desc.len()].copy_from_slice(desc.as_bytes());
+        extra.extend_from_slice(&d);
+    }
+    let vlrs: [(&str, u16, &str, &[u8]); 2] = [("LASF_Projection", 2112, "OGC WKT coordinate system", &wkt), ("LASF_Spec", 4, "Extra bytes", &extra)];
+    let vlr_bytes: usize = vlrs.iter().map(|v| 54 + v.3.len()).sum();
+    let header_size = 375u16;
+    let record_len = 36u16 + 8;
+    let mut h = Vec::with_capacity(375);
+    h.extend_from_slice(b"LASF");
+    h.extend_from_slice(&0u16.to_le_bytes()); // file source id
+    h.extend_from_slice(&16u16.to_le_bytes()); // global encoding: WKT
+    h.extend_from_slice(&[0u8; 16]); // project GUID
+    h.extend_from_slice(&[1, 4]);
+    h.extend_from_slice(&fixed::<32>("sensorbox"));
+    h.extend_from_slice(&fixed::<32>(&format!("sensorbox map {}", env!("CARGO_PKG_VERSION"))));
+    let (doy, year) = today();
+    h.extend_from_slice(&doy.to_le_bytes());
+    h.extend_from_slice(&year.to_le_bytes());
+    h.extend_from_slice(&header_size.to_le_bytes());
+    h.extend_from_slice(&((header_size as usize + vlr_bytes) as u32).to_le_bytes());
+    h.extend_from_slice(&(vlrs.len() as u32).to_le_bytes());
+    h.push(7);
+    h.extend_from_slice(&record_len.to_le_bytes());
+    h.extend_from_slice(&0u32.to_le_bytes()); // legacy count: 0 for formats 6-10
+    h.extend_from_slice(&[0u8; 20]);
+    for _ in 0..3 {
+        h.extend_from_slice(&scale.to_le_bytes());
+    }
+    for o in offset {
+        h.extend_from_slice(&o.to_le_bytes());
+    }
+    for k in 0..3 {
+        h.extend_from_slice(&hi[k].to_le_bytes());
+        h.extend_from_slice(&lo[k].to_le_bytes());
+    }
+    h.extend_from_slice(&0u64.to_le_bytes()); // waveform
+    h.extend_from_slice(&0u64.to_le_bytes()); // first EVLR
+    h.extend_from_slice(&0u32.to_le_bytes()); // EVLR count
+    h.extend_from_slice(&(geo.len() as u64).to_le_bytes());
+    let mut by_return = [0u64; 15];
+    by_return[0] = geo.len() as u64;
+    for c in by_return {
+        h.extend_from_slice(&c.to_le_bytes());
+    }
+    debug_assert_eq!(h.len(), header_size as usize);
+    let mut w = create(path)?;
+    let e = io(path);
+    w.write_all(&h).map_err(&e)?;
+    for (user, id, desc, data) in vlrs {
+        w.write_all(&0u16.to_le_bytes()).map_err(&e)?;
+        w.write_all(&fixed::<16>(user)).map_err(&e)?;
+        w.write_all(&id.to_le_bytes()).map_err(&e)?;
+        w.write_all(&(data.len() as u16).to_le_bytes()).map_err(&e)?;
+        w.write_all(&fixed::<32>(desc)).map_err(&e)?;
+        w.write_all(data).map_err(&e)?;
+    }
+    let mut rec = [0u8; 44];
+    for (i, g) in geo.iter().enumerate() {
+        for k in 0..3 {
+            let q = ((g[k] - offset[k]) / scale).round() as i32;
+            rec[4 * k..4 * k + 4].copy_from_slice(&q.to_le_bytes());
+        }
+        // intensity 0; return 1 of 1; no flags; class 0 (never classified); user 0; angle 0;
+        // point source 0; GPS time 0.
+        rec[12..30].fill(0);
+        rec[14] = 0x11;
+        let c = cloud.rgb[i];
+        for k in 0..3 {
+            rec[30 + 2 * k..32 + 2 * k].copy_from_slice(&(c[k] as u16 * 257).to_le_bytes());
+        }
+        rec[36..40].copy_from_slice(&cloud.grvi[i].to_le_bytes());
+        rec[40..44].copy_from_slice(&cloud.height[i].to_le_bytes());
+        w.write_all(&rec).map_err(&e)?;
+    }
+    w.flush().map_err(&e)?;
+    Ok(zone)
+}
+
+fn fixed<const N: usize>(s: &str) -> [u8; N] {
+    let mut b = [0u8; N];
+    let n = s.len().min(N);
+    b[..n].copy_from_slice(&s.as_bytes()[..n]);
+    b
+}
+
+/// Day of year and year (UTC) of now.
+fn today() -> (u16, u16) {
+    let days = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs() / 86_400).unwrap_or(0) as i64;
+    // Civil from days (Howard Hinnant's algorithm), then day of year.
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy_mar = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy_mar + 2) / 153;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + if m <= 2 { 1 } else { 0 };
+    let leap = (y % 4 == 0 && y % 100 != 0) || y % 400 == 0;
+    let before_march = if leap { 60 } else { 59 };
+    let doy = if m <= 2 { doy_mar - 305 } else { doy_mar + before_march } + 1;
+    (doy as u16, y as u16)
+}
+
+/// PCD v0.7, binary: x y z (float, ENU) and rgb packed into a float as PCL's PointXYZRGB.
+pub fn write_pcd(path: &Path, cloud: &MapCloud) -> Result<(), MapIoError> {
+    let mut w = create(path)?;
+    let e = io(path);
+    let n = cloud.len();
+    write!(w, "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z rgb\nSIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA binary\n").map_err(&e)?;
+    for i in 0..n {
+        let p = cloud.positions[i];
+        for v in p {
+            w.write_all(&v.to_le_bytes()).map_err(&e)?;
+        }
+        let c = cloud.rgb[i];
+        let packed = ((c[0] as u32) << 16) | ((c[1] as u32) << 8) | c[2] as u32;
+        w.write_all(&packed.to_le_bytes()).map_err(&e)?;
+    }
+    w.flush().map_err(&e)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cloud() -> MapCloud {
+        let positions = vec![[1.0, 2.0, 3.0], [-1.5, 0.25, 0.0]];
+        let rgb = vec![[10, 200, 30], [255, 0, 0]];
+        MapCloud { grvi: rgb.iter().map(|c| super::super::cloud::grvi(*c)).collect(), height: vec![0.5, 0.0], positions, rgb }
+    }
+
+    #[test]
+    fn ply_round_trips_through_the_reader() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("m.ply");
+        let o = EnuFrame::new(40.4545, 17.9085, 80.0);
+        write_ply(&p, &cloud(), &o).unwrap();
+        let back = read_ply(&p).unwrap();
+        assert_eq!(back.positions, cloud().positions);
+        assert_eq!(back.rgb.unwrap(), cloud().rgb);
+        let bo = back.origin.unwrap();
+        assert!((bo.lat_deg - o.lat_deg).abs() < 1e-9 && (bo.height_m - 80.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn ply_reader_refuses_garbage_with_a_reason() {
+        for bad in [&b"ply\nformat binary_little_endian 1.0\nelement vertex 5\nproperty float x\nproperty float y\nproperty float z\nend_header\n\0\0\0\0"[..], b"garbage", b"ply\nformat binary_big_endian 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n"] {
+            assert!(parse_ply(bad).is_err());
+        }
+        let ascii = b"ply\nformat ascii 1.0\nelement vertex 2\nproperty double x\nproperty double y\nproperty double z\nelement face 0\nproperty list uchar int vertex_indices\nend_header\n1 2 3\n4 5 6\n";
+        assert_eq!(parse_ply(ascii).unwrap().positions, vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]);
+    }
+
+    #[test]
+    fn las_header_fields_are_where_the_spec_puts_them() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("m.las");
+        let o = EnuFrame::new(40.4545, 17.9085, 80.0);
+        let zone = write_las(&p, &cloud(), &o).unwrap();
+        assert_eq!(zone.epsg(), 32633);
+        let b = std::fs::read(&p).unwrap();
+        assert_eq!(&b[..4], b"LASF");
+        assert_eq!((b[24], b[25]), (1, 4));
+        assert_eq!(u16::from_le_bytes([b[94], b[95]]), 375);
+        let data_at = u32::from_le_bytes(b[96..100].try_into().unwrap()) as usize;
+        assert_eq!(b[104], 7);
+        assert_eq!(u16::from_le_bytes([b[105], b[106]]), 44);
+        assert_eq!(u64::from_le_bytes(b[247..255].try_into().unwrap()), 2);
+        assert_eq!(b.len(), data_at + 2 * 44);
+        let (doy, year) = today();
+        assert!((1..=366).contains(&doy) && year >= 2024);
+    }
+}

@@ -1,0 +1,46 @@
+//! Mapping (paper §4-5): the multi-view geo-referenced point cloud of a session, its
+//! vegetation index and elevation renders, and the mesh and Gazebo model made from it.
+//! Pipeline and formats: `docs/mapping.md`.
+
+pub mod build;
+pub mod cloud;
+pub mod deproject;
+pub mod io;
+pub mod poses;
+pub mod render;
+pub mod utm;
+pub mod voxel;
+
+use std::path::PathBuf;
+
+#[derive(Debug, thiserror::Error)]
+pub enum MappingError {
+    #[error("{session}: no fused trajectory (eif.mcap): run `sensorbox fuse {session}` first, or map with GNSS-only poses: `--poses rtk`", session = .session.display())]
+    NoTrajectory { session: PathBuf },
+    #[error("{session}: no ground truth (/ground_truth/odom and the simulator's origin exist only in simulated sessions)", session = .session.display())]
+    NoGroundTruth { session: PathBuf },
+    #[error("{session}: the {poses} trajectory has fewer than two poses", session = .session.display())]
+    EmptyTrajectory { session: PathBuf, poses: &'static str },
+    #[error("{session}: no usable /gnss/fix message (for the origin of w and the rtk poses)", session = .session.display())]
+    NoFix { session: PathBuf },
+    #[error("{session}: the session has no topic {topic}", session = .session.display())]
+    NoTopic { session: PathBuf, topic: String },
+    #[error("{session}: no camera {camera} with depth and colour streams", session = .session.display())]
+    NoCamera { session: PathBuf, camera: String },
+    #[error("camera {camera}: {reason}")]
+    Calibration { camera: String, reason: String },
+    #[error("{session}: {frames} depth frames gave no point in range (per camera: {detail})", session = .session.display())]
+    NoPoints { session: PathBuf, frames: u64, detail: String },
+    #[error("--range {min}..{max}: need 0 <= MIN < MAX, finite")]
+    Range { min: f64, max: f64 },
+    #[error("--voxel {voxel_m} m: about {estimated_voxels:.3e} voxels ({need_mb:.0} MB) expected, over the memory budget of {budget_mb} MB; use a larger voxel")]
+    TooFine { voxel_m: f64, estimated_voxels: f64, need_mb: f64, budget_mb: u64 },
+    #[error(transparent)]
+    Voxel(#[from] voxel::VoxelError),
+    #[error(transparent)]
+    Io(#[from] io::MapIoError),
+    #[error(transparent)]
+    Reader(#[from] crate::reader::session::ReaderError),
+    #[error(transparent)]
+    Camera(#[from] crate::reader::camera::CameraModelError),
+}

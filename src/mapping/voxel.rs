@@ -1,0 +1,388 @@
+//! Streaming voxel grid: centroid and mean colour per occupied voxel, for clouds far larger
+//! than memory (a session's raw points are never held together).
+//!
+//! Points are buffered as (voxel key, offset in the voxel, colour) items; a full buffer is
+//! radix-sorted by key, reduced to one record per voxel, and merged into sorted per-tile
+//! vectors (a tile is 256^3 voxels). Sorting instead of hashing per point: the reference notes
+//! (§3.3) measured a sort-based grid 2-3x faster than a hash map on sparse clouds, and merging
+//! tile by tile never needs a second copy of the whole grid. A record is 20 bytes (running
+//! means, quantised), so memory is about 20 bytes per occupied voxel plus the buffer.
+
+use std::collections::HashMap;
+
+/// Voxels per tile side, as a power of two.
+const TILE_BITS: u32 = 8;
+/// Bits of each biased tile coordinate in a key: 3 * 13 + 24 = 63 bits.
+const TILE_COORD_BITS: u32 = 13;
+const TILE_BIAS: i64 = 1 << (TILE_COORD_BITS - 1);
+/// Largest voxel index magnitude a key can hold.
+pub const MAX_VOXEL_INDEX: i64 = TILE_BIAS << TILE_BITS;
+/// Offsets are stored in 1/65536 of a voxel.
+const OFFSET_STEPS: f32 = 65535.0;
+/// Bytes one voxel costs once merged.
+pub const BYTES_PER_VOXEL: usize = std::mem::size_of::<VoxelRecord>();
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum VoxelError {
+    #[error("voxel size {0} m: must be positive and finite")]
+    BadSize(f64),
+    #[error("point ({x:.1}, {y:.1}, {z:.1}) m is beyond the grid's extent (+-{limit:.0} m from the origin at voxel size {size} m)")]
+    OutOfExtent { x: f64, y: f64, z: f64, limit: f64, size: f64 },
+    #[error("the voxel grid would need more than its memory budget of {budget_mb} MB ({voxels} voxels so far at {size} m); use a larger --voxel")]
+    Memory { budget_mb: u64, voxels: usize, size: f64 },
+}
+
+/// A buffered point: packed key, offset inside the voxel (0..1 of a voxel), colour.
+#[derive(Debug, Clone, Copy)]
+#[repr(C)]
+struct Item {
+    key: u64,
+    off: [f32; 3],
+    rgb: [u8; 4],
+}
+
+/// One occupied voxel of a tile: local index (24 bits) and sample count (saturating at
+/// 2^16 - 1: beyond that the means stay where they are), mean offset, mean colour.
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[repr(C)]
+struct VoxelRecord {
+    local: u32,
+    count: u16,
+    off: [u16; 3],
+    /// Mean colour in 1/256 of a level: a merge adding a few samples to many still moves it.
+    rgb: [u16; 3],
+    _pad: u16,
+}
+
+/// One output voxel: centroid in the grid's frame and mean colour.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Voxel {
+    pub position: [f64; 3],
+    pub rgb: [u8; 3],
+    pub count: u32,
+}
+
+#[derive(Debug)]
+pub struct VoxelGrid {
+    size: f64,
+    inv: f64,
+    tiles: HashMap<u64, Vec<VoxelRecord>>,
+    pending: Vec<Item>,
+    scratch: Vec<Item>,
+    batch: usize,
+    voxels: usize,
+    points: u64,
+    budget_bytes: usize,
+}
+
+impl VoxelGrid {
+    /// A grid of `size` metres with a buffer of `batch` points and a memory budget for the
+    /// merged voxels.
+    pub fn new(size: f64, batch: usize, budget_bytes: usize) -> Result<VoxelGrid, VoxelError> {
+        if !(size.is_finite() && size > 0.0) {
+            return Err(VoxelError::BadSize(size));
+        }
+        let batch = batch.max(1024);
+        Ok(VoxelGrid {
+            size,
+            inv: 1.0 / size,
+            tiles: HashMap::new(),
+            pending: Vec::with_capacity(batch),
+            scratch: Vec::new(),
+            batch,
+            voxels: 0,
+            points: 0,
+            budget_bytes,
+        })
+    }
+
+    pub fn voxel_size(&self) -> f64 {
+        self.size
+    }
+
+    /// Points added so far.
+    pub fn points(&self) -> u64 {
+        self.points
+    }
+
+    /// Half-width of the region the grid can hold, metres.
+    pub fn extent_m(&self) -> f64 {
+        MAX_VOXEL_INDEX as f64 * self.size
+    }
+
+    /// Adds one point.
+    #[inline]
+    pub fn add(&mut self, p: [f64; 3], rgb: [u8; 3]) -> Result<(), VoxelError> {
+        let (key, off) = self.key_of(p)?;
+        self.pending.push(Item { key, off, rgb: [rgb[0], rgb[1], rgb[2], 0] });
+        self.points += 1;
+        if self.pending.len() >= self.batch {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    /// Adds many points (positions and colours of equal length).
+    pub fn add_points(&mut self, points: &[[f64; 3]], rgb: &[[u8; 3]]) -> Result<(), VoxelError> {
+        for (p, c) in points.iter().zip(rgb) {
+            self.add(*p, *c)?;
+        }
+        Ok(())
+    }
+
+    #[inline]
+    fn key_of(&self, p: [f64; 3]) -> Result<(u64, [f32; 3]), VoxelError> {
+        let f = [(p[0] * self.inv).floor(), (p[1] * self.inv).floor(), (p[2] * self.inv).floor()];
+        let lim = MAX_VOXEL_INDEX as f64;
+        // NaN fails these comparisons too.
+        if !(f[0].abs() < lim && f[1].abs() < lim && f[2].abs() < lim) {
+            return Err(VoxelError::OutOfExtent { x: p[0], y: p[1], z: p[2], limit: self.extent_m(), size: self.size });
+        }
+        let off = [(p[0] * self.inv - f[0]) as f32, (p[1] * self.inv - f[1]) as f32, (p[2] * self.inv - f[2]) as f32];
+        Ok((pack_key(f[0] as i64, f[1] as i64, f[2] as i64), off))
+    }
+
+    /// Sorts and reduces the buffer into the tiles.
+    pub fn flush(&mut self) -> Result<(), VoxelError> {
+        if self.pending.is_empty() {
+            return Ok(());
+        }
+        radix_sort(&mut self.pending, &mut self.scratch);
+        let items = std::mem::take(&mut self.pending);
+        let mut i = 0;
+        let mut run: Vec<VoxelRecord> = Vec::new();
+        while i < items.len() {
+            let tile = items[i].key >> 24;
+            run.clear();
+            while i < items.len() && items[i].key >> 24 == tile {
+                let key = items[i].key;
+                let (mut s, mut c, mut n) = ([0f32; 3], [0u32; 3], 0u32);
+                while i < items.len() && items[i].key == key {
+                    let it = &items[i];
+                    for k in 0..3 {
+                        s[k] += it.off[k];
+                        c[k] += it.rgb[k] as u32;
+                    }
+                    n += 1;
+                    i += 1;
+                }
+                let nf = n as f32;
+                run.push(VoxelRecord {
+                    local: (key & 0xFF_FFFF) as u32,
+                    count: n.min(u16::MAX as u32) as u16,
+                    off: s.map(|v| quantise(v / nf)),
+                    rgb: [0, 1, 2].map(|k| ((c[k] as u64 * 256 + n as u64 / 2) / n as u64).min(u16::MAX as u64) as u16),
+                    _pad: 0,
+                });
+            }
+            let slot = self.tiles.entry(tile).or_default();
+            let before = slot.len();
+            if slot.is_empty() {
+                slot.extend_from_slice(&run);
+            } else {
+                *slot = merge(slot, &run);
+            }
+            self.voxels += slot.len() - before;
+        }
+        self.pending = items;
+        self.pending.clear();
+        if self.voxels * BYTES_PER_VOXEL > self.budget_bytes {
+            return Err(VoxelError::Memory { budget_mb: (self.budget_bytes >> 20) as u64, voxels: self.voxels, size: self.size });
+        }
+        Ok(())
+    }
+
+    /// Occupied voxels (after a flush).
+    pub fn len(&mut self) -> usize {
+        self.voxels
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.voxels == 0 && self.pending.is_empty()
+    }
+
+    /// Every occupied voxel, in key order (tiles sorted), consuming the grid.
+    pub fn finish(mut self) -> Result<Vec<Voxel>, VoxelError> {
+        self.flush()?;
+        let mut tiles: Vec<(u64, Vec<VoxelRecord>)> = self.tiles.drain().collect();
+        tiles.sort_unstable_by_key(|t| t.0);
+        let mut out = Vec::with_capacity(self.voxels);
+        for (tile, recs) in tiles {
+            for r in recs {
+                let (ix, iy, iz) = unpack_key((tile << 24) | r.local as u64);
+                let o = r.off.map(|q| q as f64 / OFFSET_STEPS as f64);
+                out.push(Voxel {
+                    position: [(ix as f64 + o[0]) * self.size, (iy as f64 + o[1]) * self.size, (iz as f64 + o[2]) * self.size],
+                    rgb: r.rgb.map(|c| ((c as u32 + 128) >> 8).min(255) as u8),
+                    count: r.count as u32,
+                });
+            }
+        }
+        Ok(out)
+    }
+}
+
+#[inline]
+fn quantise(v: f32) -> u16 {
+    (v.clamp(0.0, 1.0) * OFFSET_STEPS).round() as u16
+}
+
+/// Packs voxel indices into a key whose order is tile-major (so a tile's voxels are
+/// contiguous after sorting), then local x, y, z.
+#[inline]
+pub fn pack_key(ix: i64, iy: i64, iz: i64) -> u64 {
+    let t = |i: i64| ((i >> TILE_BITS) + TILE_BIAS) as u64;
+    let l = |i: i64| (i & ((1 << TILE_BITS) - 1)) as u64;
+    (t(ix) << (24 + 2 * TILE_COORD_BITS)) | (t(iy) << (24 + TILE_COORD_BITS)) | (t(iz) << 24) | (l(ix) << 16) | (l(iy) << 8) | l(iz)
+}
+
+pub fn unpack_key(k: u64) -> (i64, i64, i64) {
+    let m = (1u64 << TILE_COORD_BITS) - 1;
+    let t = |shift: u32| ((k >> shift) & m) as i64 - TILE_BIAS;
+    let l = |shift: u32| ((k >> shift) & 0xFF) as i64;
+    (
+        (t(24 + 2 * TILE_COORD_BITS) << TILE_BITS) | l(16),
+        (t(24 + TILE_COORD_BITS) << TILE_BITS) | l(8),
+        (t(24) << TILE_BITS) | l(0),
+    )
+}
+
+/// Merges two runs sorted by `local`, combining equal voxels by weighted means.
+fn merge(a: &[VoxelRecord], b: &[VoxelRecord]) -> Vec<VoxelRecord> {
+    let mut out = Vec::with_capacity(a.len() + b.len());
+    let (mut i, mut j) = (0, 0);
+    while i < a.len() && j < b.len() {
+        match a[i].local.cmp(&b[j].local) {
+            std::cmp::Ordering::Less => {
+                out.push(a[i]);
+                i += 1;
+            }
+            std::cmp::Ordering::Greater => {
+                out.push(b[j]);
+                j += 1;
+            }
+            std::cmp::Ordering::Equal => {
+                out.push(combine(&a[i], &b[j]));
+                i += 1;
+                j += 1;
+            }
+        }
+    }
+    out.extend_from_slice(&a[i..]);
+    out.extend_from_slice(&b[j..]);
+    out
+}
+
+fn combine(a: &VoxelRecord, b: &VoxelRecord) -> VoxelRecord {
+    if a.count == u16::MAX {
+        return *a;
+    }
+    let (na, nb) = (a.count as f32, b.count as f32);
+    let wa = na / (na + nb);
+    let wb = 1.0 - wa;
+    VoxelRecord {
+        local: a.local,
+        count: (a.count as u32 + b.count as u32).min(u16::MAX as u32) as u16,
+        off: [0, 1, 2].map(|k| (a.off[k] as f32 * wa + b.off[k] as f32 * wb).round() as u16),
+        rgb: [0, 1, 2].map(|k| (a.rgb[k] as f32 * wa + b.rgb[k] as f32 * wb).round() as u16),
+        _pad: 0,
+    }
+}
+
+/// LSD radix sort by key, 8 bits a pass, skipping the passes whose byte is the same in every
+/// key (most high bytes: a batch spans few tiles). Stable.
+fn radix_sort(v: &mut Vec<Item>, scratch: &mut Vec<Item>) {
+    let n = v.len();
+    let mut hist = [[0usize; 256]; 8];
+    for it in v.iter() {
+        let k = it.key;
+        for (b, h) in hist.iter_mut().enumerate() {
+            h[((k >> (8 * b)) & 0xFF) as usize] += 1;
+        }
+    }
+    scratch.clear();
+    scratch.resize(n, Item { key: 0, off: [0.0; 3], rgb: [0; 4] });
+    for (b, h) in hist.iter().enumerate() {
+        if h.iter().any(|&c| c == n) {
+            continue;
+        }
+        let mut pos = [0usize; 256];
+        let mut sum = 0;
+        for d in 0..256 {
+            pos[d] = sum;
+            sum += h[d];
+        }
+        for it in v.iter() {
+            let d = ((it.key >> (8 * b)) & 0xFF) as usize;
+            scratch[pos[d]] = *it;
+            pos[d] += 1;
+        }
+        std::mem::swap(v, scratch);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::collections::BTreeMap;
+
+    fn lcg(seed: &mut u64) -> f64 {
+        *seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        (*seed >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    #[test]
+    fn keys_round_trip_including_negative_indices() {
+        for (x, y, z) in [(0, 0, 0), (-1, -1, -1), (255, 256, -257), (MAX_VOXEL_INDEX - 1, -MAX_VOXEL_INDEX, 12345)] {
+            assert_eq!(unpack_key(pack_key(x, y, z)), (x, y, z));
+        }
+    }
+
+    #[test]
+    fn matches_a_brute_force_reference_with_small_batches() {
+        let size = 0.01;
+        let mut seed = 7;
+        // Points around an edge of tiles and the origin, several per voxel.
+        let pts: Vec<[f64; 3]> = (0..50_000).map(|_| [lcg(&mut seed) * 0.3 - 0.15, lcg(&mut seed) * 0.2 + 2.5, lcg(&mut seed) * 0.05 - 0.02]).collect();
+        let cols: Vec<[u8; 3]> = (0..pts.len()).map(|i| [(i % 256) as u8, (i * 7 % 256) as u8, 9]).collect();
+        let mut reference: BTreeMap<(i64, i64, i64), (usize, [f64; 3], [f64; 3])> = BTreeMap::new();
+        for (p, c) in pts.iter().zip(&cols) {
+            let k = ((p[0] / size).floor() as i64, (p[1] / size).floor() as i64, (p[2] / size).floor() as i64);
+            let e = reference.entry(k).or_insert((0, [0.0; 3], [0.0; 3]));
+            e.0 += 1;
+            for i in 0..3 {
+                e.1[i] += p[i];
+                e.2[i] += c[i] as f64;
+            }
+        }
+        // A small buffer forces many merges of partial means.
+        let mut grid = VoxelGrid::new(size, 1000, usize::MAX).unwrap();
+        grid.add_points(&pts, &cols).unwrap();
+        let out = grid.finish().unwrap();
+        assert_eq!(out.len(), reference.len());
+        let mut seen = std::collections::HashSet::new();
+        for v in &out {
+            let k = ((v.position[0] / size).floor() as i64, (v.position[1] / size).floor() as i64, (v.position[2] / size).floor() as i64);
+            assert!(seen.insert(k), "two output points in voxel {k:?}");
+            let (n, s, c) = reference[&k];
+            assert_eq!(v.count as usize, n);
+            for i in 0..3 {
+                assert!((v.position[i] - s[i] / n as f64).abs() < 1e-6, "{v:?}");
+                assert!((v.rgb[i] as f64 - c[i] / n as f64).abs() <= 0.6, "{v:?} vs {c:?}/{n}");
+            }
+        }
+    }
+
+    #[test]
+    fn refuses_bad_sizes_far_points_and_overflowing_budgets() {
+        for s in [0.0, -0.01, f64::NAN, f64::INFINITY] {
+            assert!(matches!(VoxelGrid::new(s, 10, 1), Err(VoxelError::BadSize(_))));
+        }
+        let mut g = VoxelGrid::new(0.01, 10, usize::MAX).unwrap();
+        assert!(matches!(g.add([1e6, 0.0, 0.0], [0; 3]), Err(VoxelError::OutOfExtent { .. })));
+        assert!(matches!(g.add([f64::NAN, 0.0, 0.0], [0; 3]), Err(VoxelError::OutOfExtent { .. })));
+        let mut g = VoxelGrid::new(0.01, 1024, 100 * BYTES_PER_VOXEL).unwrap();
+        let r = (0..5000).try_for_each(|i| g.add([i as f64 * 0.02, 0.0, 0.0], [0; 3]));
+        assert!(matches!(r, Err(VoxelError::Memory { .. })));
+    }
+}
