@@ -260,8 +260,19 @@ fn map_cmd(a: &MapArgs) -> Result<ExitCode> {
 }
 
 fn mesh_cmd(a: &MeshArgs) -> Result<ExitCode> {
-    let _ = a;
-    bail!("mesh: not built yet")
+    use sensorbox::mapping::mesh_export::{mesh_map, write_gazebo_model, write_mesh_files, MeshOptions};
+    let opts = MeshOptions { sample_radius: a.sample_radius, radii: a.radii.clone(), gazebo: a.gazebo.clone() };
+    let (mesh, mut report) = mesh_map(&a.map, &opts)?;
+    report.outputs = write_mesh_files(&a.out, "mesh", &mesh)?;
+    if let Some(name) = &a.gazebo {
+        // Collision: about ten sample spacings a cell (a few percent of the triangles).
+        let (dir, n) = write_gazebo_model(&a.out, name, &mesh, (report.sample_radius_m * 10.0).max(0.05))?;
+        report.collision_triangles = n;
+        report.outputs.push(format!("{}/", dir.file_name().unwrap_or_default().to_string_lossy()));
+    }
+    std::fs::write(a.out.join("mesh.json"), serde_json::to_string_pretty(&report)?)?;
+    println!("mesh: {} triangles on {} of {} samples (area {:.2} m2) in {}", report.triangles, report.vertices_used, report.samples, report.area_m2, a.out.display());
+    Ok(ExitCode::SUCCESS)
 }
 
 /// A session folder (manifest gives nominal rates) or a single MCAP file.

@@ -288,7 +288,7 @@ pub fn build_map(dir: &Path, opts: &MapOptions) -> Result<(MapCloud, BoxPoses, M
 }
 
 /// Writes the map files into `out`: `map.ply`, `map.las`, optional `map.pcd`, the three
-/// top-view renders and `map.json` (the report).
+/// top-view renders, `map_path.csv` (where the box was) and `map.json` (the report).
 pub fn write_map(out: &Path, cloud: &MapCloud, poses: &BoxPoses, report: &mut MapReport, pcd: bool) -> Result<(), MappingError> {
     std::fs::create_dir_all(out).map_err(|source| io::MapIoError::Io { path: out.into(), source })?;
     let o = &poses.origin;
@@ -301,6 +301,18 @@ pub fn write_map(out: &Path, cloud: &MapCloud, poses: &BoxPoses, report: &mut Ma
         io::write_pcd(&out.join("map.pcd"), cloud)?;
         report.outputs.push("map.pcd".into());
     }
+    // The sensor path (10 Hz) orients the mesh normals towards where the cameras were.
+    let mut csv = String::from("t_ns,x,y,z\n");
+    let mut next = i64::MIN;
+    for s in &poses.trajectory.samples {
+        if s.t_ns >= next {
+            let p = s.pose.translation;
+            csv.push_str(&format!("{},{:.4},{:.4},{:.4}\n", s.t_ns, p.x, p.y, p.z));
+            next = s.t_ns + 100_000_000;
+        }
+    }
+    std::fs::write(out.join("map_path.csv"), csv).map_err(|source| io::MapIoError::Io { path: out.join("map_path.csv"), source })?;
+    report.outputs.push("map_path.csv".into());
     let pixel = (report.voxel_m * 2.0).max(0.01);
     for (panel, name) in [(Panel::Rgb, "map_rgb.png"), (Panel::Grvi, "map_grvi.png"), (Panel::Elevation, "map_elevation.png")] {
         render_top(cloud, panel, &out.join(name), pixel, 2.5)?;

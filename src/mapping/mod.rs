@@ -6,6 +6,9 @@ pub mod build;
 pub mod cloud;
 pub mod deproject;
 pub mod io;
+pub mod kdtree;
+pub mod mesh;
+pub mod mesh_export;
 pub mod poses;
 pub mod render;
 pub mod utm;
@@ -35,6 +38,8 @@ pub enum MappingError {
     Range { min: f64, max: f64 },
     #[error("--voxel {voxel_m} m: about {estimated_voxels:.3e} voxels ({need_mb:.0} MB) expected, over the memory budget of {budget_mb} MB; use a larger voxel")]
     TooFine { voxel_m: f64, estimated_voxels: f64, need_mb: f64, budget_mb: u64 },
+    #[error("mesh: {0}")]
+    Mesh(String),
     #[error(transparent)]
     Voxel(#[from] voxel::VoxelError),
     #[error(transparent)]

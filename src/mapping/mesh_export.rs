@@ -1,0 +1,392 @@
+//! `sensorbox mesh`: a map PLY -> Poisson-disk samples -> normals -> Ball Pivoting -> colour
+//! transfer (vertex colours from the dense map, and a baked texture atlas: each triangle
+//! gets a square of texels) -> OBJ + MTL + PNG, PLY mesh, and a Gazebo model folder
+//! (visual: the textured OBJ; collision: a vertex-clustered, decimated binary STL).
+
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+use tracing::info;
+
+use super::io::{read_ply, MapIoError};
+use super::kdtree::KdTree;
+use super::mesh::{ball_pivoting, mean_spacing, normals, poisson_disk};
+use super::MappingError;
+
+type P = [f32; 3];
+
+#[derive(Debug, Clone, Default)]
+pub struct MeshOptions {
+    /// Poisson-disk radius; default 1.5 x the map's mean spacing.
+    pub sample_radius: Option<f64>,
+    /// Ball radii; default 1.5, 3 and 6 x the samples' mean spacing.
+    pub radii: Vec<f64>,
+    pub gazebo: Option<String>,
+}
+
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct MeshReport {
+    pub map_points: usize,
+    pub map_spacing_m: f32,
+    pub sample_radius_m: f32,
+    pub samples: usize,
+    pub radii_m: Vec<f32>,
+    pub triangles: usize,
+    pub vertices_used: usize,
+    pub area_m2: f64,
+    pub collision_triangles: usize,
+    pub outputs: Vec<String>,
+}
+
+/// A triangle mesh with per-vertex colours and normals.
+#[derive(Debug, Clone, Default)]
+pub struct Mesh {
+    pub vertices: Vec<P>,
+    pub normals: Vec<P>,
+    pub colours: Vec<[u8; 3]>,
+    pub triangles: Vec<[u32; 3]>,
+}
+
+fn ioerr(path: &Path) -> impl Fn(std::io::Error) -> MappingError + '_ {
+    move |source| MappingError::Io(MapIoError::Io { path: path.to_path_buf(), source })
+}
+
+/// Sensor positions `sensorbox map` wrote beside the map (`map_path.csv`: t_ns,x,y,z), if any.
+fn sensor_path(map: &Path) -> Vec<P> {
+    let Ok(text) = std::fs::read_to_string(map.with_file_name("map_path.csv")) else { return Vec::new() };
+    text.lines()
+        .skip(1)
+        .filter_map(|l| {
+            let v: Vec<f32> = l.split(',').skip(1).filter_map(|x| x.trim().parse().ok()).collect();
+            (v.len() == 3).then(|| [v[0], v[1], v[2]])
+        })
+        .collect()
+}
+
+/// Builds the mesh of a map.
+pub fn mesh_map(map: &Path, opts: &MeshOptions) -> Result<(Mesh, MeshReport), MappingError> {
+    let cloud = read_ply(map)?;
+    if cloud.positions.len() < 3 {
+        return Err(MappingError::Io(MapIoError::Ply { path: map.into(), reason: format!("{} points: too few to mesh", cloud.positions.len()) }));
+    }
+    let mut report = MeshReport { map_points: cloud.positions.len(), ..Default::default() };
+    let dense = KdTree::new(&cloud.positions);
+    let spacing = mean_spacing(&dense, &cloud.positions);
+    report.map_spacing_m = spacing;
+    let radius = opts.sample_radius.map(|r| r as f32).unwrap_or(1.5 * spacing);
+    if !(radius.is_finite() && radius > 0.0) {
+        return Err(MappingError::Mesh(format!("sample radius {radius} m: must be positive")));
+    }
+    report.sample_radius_m = radius;
+    let keep = poisson_disk(&cloud.positions, radius);
+    let vertices: Vec<P> = keep.iter().map(|&i| cloud.positions[i as usize]).collect();
+    report.samples = vertices.len();
+    info!(map_points = report.map_points, spacing_m = spacing, samples = vertices.len(), "Poisson-disk samples");
+    let tree = KdTree::new(&vertices);
+    let path = sensor_path(map);
+    let path_tree = KdTree::new(&path);
+    let nrm = normals(&tree, &vertices, 10, |p| {
+        // Towards the nearest position the sensor box had, or up without a path.
+        let mut out = Vec::with_capacity(1);
+        path_tree.knn(p, 1, &mut out);
+        match out.first() {
+            Some(&(_, i)) => path[i as usize],
+            None => [p[0], p[1], p[2] + 10.0],
+        }
+    });
+    let s_spacing = mean_spacing(&tree, &vertices);
+    let radii: Vec<f32> = if opts.radii.is_empty() { vec![1.5 * s_spacing, 3.0 * s_spacing, 6.0 * s_spacing] } else { opts.radii.iter().map(|&r| r as f32).collect() };
+    if radii.iter().any(|r| !(r.is_finite() && *r > 0.0)) {
+        return Err(MappingError::Mesh(format!("ball radii {radii:?}: must be positive")));
+    }
+    let mut radii = radii;
+    radii.sort_by(f32::total_cmp);
+    report.radii_m = radii.clone();
+    let triangles = ball_pivoting(&vertices, &nrm, &radii);
+    report.triangles = triangles.len();
+    let mut used = vec![false; vertices.len()];
+    for t in &triangles {
+        for &v in t {
+            used[v as usize] = true;
+        }
+    }
+    report.vertices_used = used.iter().filter(|u| **u).count();
+    report.area_m2 = triangles.iter().map(|t| tri_area(&vertices, t) as f64).sum();
+    info!(triangles = triangles.len(), area_m2 = report.area_m2, "Ball Pivoting");
+    // Colour transfer: each vertex takes the mean colour of the dense map's points around it
+    // (its 6 nearest), so the sparser mesh keeps the map's colours.
+    let colours: Vec<[u8; 3]> = match &cloud.rgb {
+        Some(rgb) => {
+            use rayon::prelude::*;
+            vertices
+                .par_iter()
+                .map_init(Vec::new, |out, v| {
+                    dense.knn(v, 6, out);
+                    let mut s = [0u32; 3];
+                    for &(_, i) in out.iter() {
+                        for k in 0..3 {
+                            s[k] += rgb[i as usize][k] as u32;
+                        }
+                    }
+                    let n = out.len().max(1) as u32;
+                    s.map(|c| ((c + n / 2) / n) as u8)
+                })
+                .collect()
+        }
+        None => vec![[180, 180, 180]; vertices.len()],
+    };
+    Ok((Mesh { vertices, normals: nrm, colours, triangles }, report))
+}
+
+fn tri_area(v: &[P], t: &[u32; 3]) -> f32 {
+    let (a, b, c) = (v[t[0] as usize], v[t[1] as usize], v[t[2] as usize]);
+    let (u, w) = ([b[0] - a[0], b[1] - a[1], b[2] - a[2]], [c[0] - a[0], c[1] - a[1], c[2] - a[2]]);
+    let n = [u[1] * w[2] - u[2] * w[1], u[2] * w[0] - u[0] * w[2], u[0] * w[1] - u[1] * w[0]];
+    0.5 * (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt()
+}
+
+/// Texels per atlas cell side (one triangle a cell, in its lower half).
+const CELL: u32 = 4;
+
+/// Writes `<name>.obj`, `<name>.mtl`, `<name>.png` (the baked atlas) and `<name>.ply`
+/// (vertex colours) into `dir`. Returns the file names.
+pub fn write_mesh_files(dir: &Path, name: &str, mesh: &Mesh) -> Result<Vec<String>, MappingError> {
+    std::fs::create_dir_all(dir).map_err(ioerr(dir))?;
+    let cells_needed = mesh.triangles.len().max(1);
+    let per_row = (cells_needed as f64).sqrt().ceil() as u32;
+    let side = per_row * CELL;
+    let mut tex = vec![0u8; (side * side * 3) as usize];
+    let mut uvs: Vec<[f32; 2]> = Vec::with_capacity(mesh.triangles.len() * 3);
+    for (t_i, t) in mesh.triangles.iter().enumerate() {
+        let cell = t_i as u32;
+        let (cx, cy) = ((cell % per_row) * CELL, (cell / per_row) * CELL);
+        // Corners of the lower half of the cell, at texel centres, so sampling stays inside.
+        let (lo, hi) = (0.5f32, CELL as f32 - 0.5);
+        let corners: [[f32; 2]; 3] = [[lo, lo], [hi, lo], [lo, hi]];
+        let cols = t.map(|v| mesh.colours[v as usize]);
+        // Bake: each texel takes the barycentric blend of the vertex colours (the texels of
+        // the upper half, unused, the nearest blend, so filtering never bleeds black in).
+        for y in 0..CELL {
+            for x in 0..CELL {
+                let (fx, fy) = (x as f32 + 0.5, y as f32 + 0.5);
+                let w = barycentric(corners, [fx, fy]);
+                let k = (((cy + y) * side + cx + x) * 3) as usize;
+                for ch in 0..3 {
+                    tex[k + ch] = (w[0] * cols[0][ch] as f32 + w[1] * cols[1][ch] as f32 + w[2] * cols[2][ch] as f32).round().clamp(0.0, 255.0) as u8;
+                }
+            }
+        }
+        for c in corners {
+            // OBJ v runs upwards, image rows downwards.
+            uvs.push([(cx as f32 + c[0]) / side as f32, 1.0 - (cy as f32 + c[1]) / side as f32]);
+        }
+    }
+    let png_name = format!("{name}.png");
+    write_png(&dir.join(&png_name), side, side, &tex)?;
+    let mtl_name = format!("{name}.mtl");
+    let mtl = dir.join(&mtl_name);
+    std::fs::write(&mtl, format!("# sensorbox mesh\nnewmtl map\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nd 1\nillum 1\nmap_Kd {png_name}\n")).map_err(ioerr(&mtl))?;
+    let obj_name = format!("{name}.obj");
+    let obj = dir.join(&obj_name);
+    {
+        let mut w = BufWriter::new(std::fs::File::create(&obj).map_err(ioerr(&obj))?);
+        let e = ioerr(&obj);
+        writeln!(w, "# sensorbox mesh: metres, East-North-Up\nmtllib {mtl_name}\no map").map_err(&e)?;
+        for v in &mesh.vertices {
+            writeln!(w, "v {} {} {}", v[0], v[1], v[2]).map_err(&e)?;
+        }
+        for n in &mesh.normals {
+            writeln!(w, "vn {} {} {}", n[0], n[1], n[2]).map_err(&e)?;
+        }
+        for uv in &uvs {
+            writeln!(w, "vt {} {}", uv[0], uv[1]).map_err(&e)?;
+        }
+        writeln!(w, "usemtl map").map_err(&e)?;
+        for (i, t) in mesh.triangles.iter().enumerate() {
+            let (a, b, c) = (t[0] + 1, t[1] + 1, t[2] + 1);
+            let u = 3 * i as u32 + 1;
+            writeln!(w, "f {a}/{u}/{a} {b}/{}/{b} {c}/{}/{c}", u + 1, u + 2).map_err(&e)?;
+        }
+        w.flush().map_err(&e)?;
+    }
+    let ply_name = format!("{name}.ply");
+    write_mesh_ply(&dir.join(&ply_name), mesh)?;
+    Ok(vec![obj_name, mtl_name, png_name, ply_name])
+}
+
+fn barycentric(c: [[f32; 2]; 3], p: [f32; 2]) -> [f32; 3] {
+    let d = (c[1][1] - c[2][1]) * (c[0][0] - c[2][0]) + (c[2][0] - c[1][0]) * (c[0][1] - c[2][1]);
+    let a = ((c[1][1] - c[2][1]) * (p[0] - c[2][0]) + (c[2][0] - c[1][0]) * (p[1] - c[2][1])) / d;
+    let b = ((c[2][1] - c[0][1]) * (p[0] - c[2][0]) + (c[0][0] - c[2][0]) * (p[1] - c[2][1])) / d;
+    let a = a.clamp(0.0, 1.0);
+    let b = b.clamp(0.0, 1.0 - a);
+    [a, b, 1.0 - a - b]
+}
+
+fn write_png(path: &Path, w: u32, h: u32, rgb: &[u8]) -> Result<(), MappingError> {
+    let file = std::fs::File::create(path).map_err(ioerr(path))?;
+    let mut enc = png::Encoder::new(BufWriter::new(file), w, h);
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    let to = |e: png::EncodingError| MappingError::Io(MapIoError::Io { path: path.into(), source: std::io::Error::other(e) });
+    let mut wr = enc.write_header().map_err(to)?;
+    wr.write_image_data(rgb).map_err(to)?;
+    wr.finish().map_err(to)
+}
+
+/// Binary PLY mesh: vertices with normals and colours, faces.
+pub fn write_mesh_ply(path: &Path, mesh: &Mesh) -> Result<(), MappingError> {
+    let mut w = BufWriter::new(std::fs::File::create(path).map_err(ioerr(path))?);
+    let e = ioerr(path);
+    write!(w, "ply\nformat binary_little_endian 1.0\ncomment sensorbox mesh: metres, East-North-Up\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty float nx\nproperty float ny\nproperty float nz\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nelement face {}\nproperty list uchar int vertex_indices\nend_header\n", mesh.vertices.len(), mesh.triangles.len()).map_err(&e)?;
+    for i in 0..mesh.vertices.len() {
+        for v in mesh.vertices[i].iter().chain(mesh.normals[i].iter()) {
+            w.write_all(&v.to_le_bytes()).map_err(&e)?;
+        }
+        w.write_all(&mesh.colours[i]).map_err(&e)?;
+    }
+    for t in &mesh.triangles {
+        w.write_all(&[3]).map_err(&e)?;
+        for v in t {
+            w.write_all(&(*v as i32).to_le_bytes()).map_err(&e)?;
+        }
+    }
+    w.flush().map_err(&e)
+}
+
+/// Vertex clustering: vertices merged per cube of `cell` metres (their mean), triangles whose
+/// corners fall in fewer than three cubes dropped. Coarse, watertight enough for collisions.
+pub fn decimate(mesh: &Mesh, cell: f32) -> (Vec<P>, Vec<[u32; 3]>) {
+    use std::collections::HashMap;
+    let mut ids: HashMap<(i32, i32, i32), u32> = HashMap::new();
+    let mut sums: Vec<([f64; 3], u32)> = Vec::new();
+    let map: Vec<u32> = mesh
+        .vertices
+        .iter()
+        .map(|v| {
+            let k = ((v[0] / cell).floor() as i32, (v[1] / cell).floor() as i32, (v[2] / cell).floor() as i32);
+            let id = *ids.entry(k).or_insert_with(|| {
+                sums.push(([0.0; 3], 0));
+                (sums.len() - 1) as u32
+            });
+            let s = &mut sums[id as usize];
+            for a in 0..3 {
+                s.0[a] += v[a] as f64;
+            }
+            s.1 += 1;
+            id
+        })
+        .collect();
+    let verts: Vec<P> = sums.iter().map(|(s, n)| s.map(|c| (c / *n as f64) as f32)).collect();
+    let mut seen = std::collections::HashSet::new();
+    let mut tris = Vec::new();
+    for t in &mesh.triangles {
+        let m = t.map(|v| map[v as usize]);
+        if m[0] == m[1] || m[1] == m[2] || m[0] == m[2] {
+            continue;
+        }
+        let mut key = m;
+        key.sort_unstable();
+        if seen.insert(key) {
+            tris.push(m);
+        }
+    }
+    (verts, tris)
+}
+
+/// Binary STL.
+pub fn write_stl(path: &Path, verts: &[P], tris: &[[u32; 3]]) -> Result<(), MappingError> {
+    let mut w = BufWriter::new(std::fs::File::create(path).map_err(ioerr(path))?);
+    let e = ioerr(path);
+    let mut header = [0u8; 80];
+    header[..26].copy_from_slice(b"sensorbox collision mesh  ");
+    w.write_all(&header).map_err(&e)?;
+    w.write_all(&(tris.len() as u32).to_le_bytes()).map_err(&e)?;
+    for t in tris {
+        let (a, b, c) = (verts[t[0] as usize], verts[t[1] as usize], verts[t[2] as usize]);
+        let (u, v) = ([b[0] - a[0], b[1] - a[1], b[2] - a[2]], [c[0] - a[0], c[1] - a[1], c[2] - a[2]]);
+        let n = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]];
+        let l = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt().max(1e-20);
+        for x in n.map(|c| c / l).iter().chain(&a).chain(&b).chain(&c) {
+            w.write_all(&x.to_le_bytes()).map_err(&e)?;
+        }
+        w.write_all(&[0, 0]).map_err(&e)?;
+    }
+    w.flush().map_err(&e)
+}
+
+/// Checks a Gazebo model name: it becomes a folder and a `model://` URI.
+fn valid_model_name(name: &str) -> bool {
+    !name.is_empty() && name.len() <= 64 && name.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-')
+}
+
+/// Writes the Gazebo model folder `<out>/<name>/`: model.config, model.sdf (static, visual =
+/// the textured OBJ, collision = decimated STL), meshes/. Returns the folder.
+pub fn write_gazebo_model(out: &Path, name: &str, mesh: &Mesh, collision_cell_m: f32) -> Result<(PathBuf, usize), MappingError> {
+    if !valid_model_name(name) {
+        return Err(MappingError::Mesh(format!("--gazebo {name:?}: use letters, digits, '_' and '-' (it names a folder and a model:// URI)")));
+    }
+    let dir = out.join(name);
+    let meshes = dir.join("meshes");
+    write_mesh_files(&meshes, name, mesh)?;
+    let (cv, ct) = decimate(mesh, collision_cell_m);
+    write_stl(&meshes.join("collision.stl"), &cv, &ct)?;
+    let config = format!(
+        "<?xml version=\"1.0\"?>\n<model>\n  <name>{name}</name>\n  <version>1.0</version>\n  <sdf version=\"1.7\">model.sdf</sdf>\n  <author>\n    <name>sensorbox</name>\n    <email>none@example.invalid</email>\n  </author>\n  <description>RGB-D reconstruction of a vineyard (sensorbox map + mesh), metres, East-North-Up</description>\n</model>\n"
+    );
+    std::fs::write(dir.join("model.config"), config).map_err(ioerr(&dir))?;
+    let sdf = format!(
+        "<?xml version=\"1.0\"?>\n<sdf version=\"1.7\">\n  <model name=\"{name}\">\n    <static>true</static>\n    <link name=\"link\">\n      <visual name=\"visual\">\n        <geometry>\n          <mesh>\n            <uri>model://{name}/meshes/{name}.obj</uri>\n          </mesh>\n        </geometry>\n      </visual>\n      <collision name=\"collision\">\n        <geometry>\n          <mesh>\n            <uri>model://{name}/meshes/collision.stl</uri>\n          </mesh>\n        </geometry>\n      </collision>\n    </link>\n  </model>\n</sdf>\n"
+    );
+    std::fs::write(dir.join("model.sdf"), sdf).map_err(ioerr(&dir))?;
+    Ok((dir, ct.len()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn square() -> Mesh {
+        Mesh {
+            vertices: vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 1.0, 0.0]],
+            normals: vec![[0.0, 0.0, 1.0]; 4],
+            colours: vec![[255, 0, 0], [0, 255, 0], [0, 0, 255], [255, 255, 255]],
+            triangles: vec![[0, 1, 2], [0, 2, 3]],
+        }
+    }
+
+    #[test]
+    fn texture_atlas_holds_the_vertex_colours_at_the_uvs() {
+        let dir = tempfile::tempdir().unwrap();
+        let files = write_mesh_files(dir.path(), "sq", &square()).unwrap();
+        assert_eq!(files.len(), 4);
+        let obj = std::fs::read_to_string(dir.path().join("sq.obj")).unwrap();
+        assert_eq!(obj.lines().filter(|l| l.starts_with("f ")).count(), 2);
+        let dec = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(dir.path().join("sq.png")).unwrap()));
+        let mut r = dec.read_info().unwrap();
+        let mut buf = vec![0; r.output_buffer_size().unwrap()];
+        let info = r.next_frame(&mut buf).unwrap();
+        // Texel under the first vertex's UV of the first triangle: red.
+        let vt: Vec<[f32; 2]> = obj.lines().filter_map(|l| l.strip_prefix("vt ")).map(|l| {
+            let v: Vec<f32> = l.split(' ').map(|x| x.parse().unwrap()).collect();
+            [v[0], v[1]]
+        }).collect();
+        let px = |uv: [f32; 2]| {
+            let (x, y) = ((uv[0] * info.width as f32) as usize, ((1.0 - uv[1]) * info.height as f32) as usize);
+            let k = (y * info.width as usize + x) * 3;
+            [buf[k], buf[k + 1], buf[k + 2]]
+        };
+        assert!(px(vt[0])[0] > 200, "{:?}", px(vt[0]));
+        assert!(px(vt[1])[1] > 200, "{:?}", px(vt[1]));
+    }
+
+    #[test]
+    fn decimation_merges_vertices_and_drops_degenerate_triangles() {
+        let (v, t) = decimate(&square(), 10.0);
+        assert_eq!((v.len(), t.len()), (1, 0));
+        let (v, t) = decimate(&square(), 0.5);
+        assert_eq!((v.len(), t.len()), (4, 2));
+        assert!(!valid_model_name("a/b") && valid_model_name("vineyard_row-2"));
+    }
+}
