@@ -426,5 +426,14 @@ fn demo(out: PathBuf, duration: f64, profile: SimProfile, seed: u64) -> Result<E
     println!("session: {}\n", session.display());
     let report = inspect_path(&session)?;
     print_report(&report, false)?;
+    // The map of what was recorded: fused poses when `sensorbox fuse` has run, else GNSS-only.
+    {
+        use sensorbox::mapping::{build, poses::PoseSource};
+        let poses = if session.join(sensorbox::reader::session::FUSED_TRAJECTORY_FILE).is_file() { PoseSource::Eif } else { PoseSource::Rtk };
+        let map_dir = session.join("map");
+        let (cloud, box_poses, mut map_report) = build::build_map(&session, &build::MapOptions { poses, ..Default::default() })?;
+        build::write_map(&map_dir, &cloud, &box_poses, &mut map_report, false)?;
+        println!("\nmap ({} poses): {} voxels in {} (map.ply, map.las, map_rgb.png, map_grvi.png, map_elevation.png)", poses.as_str(), map_report.voxels, map_dir.display());
+    }
     Ok(ExitCode::SUCCESS)
 }

@@ -12,6 +12,9 @@ missing=()
 command -v str2str >/dev/null 2>&1 || missing+=(rtklib)
 command -v python3 >/dev/null 2>&1 || missing+=(python3)
 python3 -c 'import venv, ensurepip' >/dev/null 2>&1 || missing+=(python3-venv)
+# libsdformat parses the Gazebo model `sensorbox mesh --gazebo` writes (tests/mapping.rs).
+pkg-config --exists sdformat12 2>/dev/null || missing+=(libsdformat-dev pkg-config)
+command -v g++ >/dev/null 2>&1 || missing+=(g++)
 if [ ${#missing[@]} -gt 0 ]; then
   echo "installing Debian packages: ${missing[*]}"
   as_root apt-get update -qq
@@ -23,7 +26,8 @@ fi
 venv=target/test-venv
 if [ ! -x "$venv/bin/python3" ]; then python3 -m venv "$venv"; fi
 "$venv/bin/python3" -m pip install --quiet --disable-pip-version-check \
-  mcap==1.6.0 mcap-ros2-support==0.6.0 rosbags==0.11.9
+  mcap==1.6.0 mcap-ros2-support==0.6.0 rosbags==0.11.9 \
+  plyfile==1.1.5 laspy==2.7.0 numpy==2.4.6
 export PATH="$PWD/$venv/bin:$PATH"
 
 # Under CI a missing checker is a failure, not a skip.

@@ -283,7 +283,7 @@ pub fn build_map(dir: &Path, opts: &MapOptions) -> Result<(MapCloud, BoxPoses, M
     let voxels = grid.finish()?;
     report.voxels = voxels.len();
     info!(points = report.points_in, voxels = report.voxels, "voxel grid done");
-    let cloud = MapCloud::from_voxels(&voxels);
+    let cloud = MapCloud::from_voxels(&voxels, opts.voxel_m);
     Ok((cloud, poses, report))
 }
 

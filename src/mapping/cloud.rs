@@ -37,8 +37,10 @@ impl MapCloud {
         self.positions.is_empty()
     }
 
-    pub fn from_voxels(voxels: &[Voxel]) -> MapCloud {
-        let positions: Vec<[f32; 3]> = voxels.iter().map(|v| v.position.map(|c| c as f32)).collect();
+    /// The cloud of a voxel grid of `size` metres. Each centroid is rounded to f32 inside its
+    /// own voxel (as a reader computes `floor(x / size)`), so no two points share a voxel.
+    pub fn from_voxels(voxels: &[Voxel], size: f64) -> MapCloud {
+        let positions: Vec<[f32; 3]> = voxels.iter().map(|v| [0, 1, 2].map(|k| f32_in_voxel(v.position[k], v.index[k], size))).collect();
         let rgb: Vec<[u8; 3]> = voxels.iter().map(|v| v.rgb).collect();
         let grvi = rgb.iter().map(|c| grvi(*c)).collect();
         let height = height_above_ground(&positions);
@@ -60,6 +62,18 @@ impl MapCloud {
         }
         (lo, hi)
     }
+}
+
+fn f32_in_voxel(x: f64, index: i64, size: f64) -> f32 {
+    let mut f = x as f32;
+    for _ in 0..64 {
+        let i = (f as f64 / size).floor() as i64;
+        if i == index {
+            break;
+        }
+        f = if i < index { f.next_up() } else { f.next_down() };
+    }
+    f
 }
 
 /// Height of each point above the ground estimate (see [`GROUND_CELL_M`]).
@@ -97,6 +111,16 @@ pub fn height_above_ground(positions: &[[f32; 3]]) -> Vec<f32> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn f32_positions_stay_in_their_voxel() {
+        // 0.07 / 0.01 is 7.000000000000001 in f64; near faces f32 rounding crosses them.
+        for (x, i) in [(0.07f64, 7i64), (99.99999999, 9999), (-0.0300000001, -4), (123.4500000001, 12345)] {
+            let f = f32_in_voxel(x, i, 0.01);
+            assert_eq!((f as f64 / 0.01).floor() as i64, i, "{x}");
+            assert!((f as f64 - x).abs() < 1e-5);
+        }
+    }
 
     #[test]
     fn grvi_of_green_red_and_black() {

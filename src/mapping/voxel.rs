@@ -58,6 +58,8 @@ struct VoxelRecord {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Voxel {
     pub position: [f64; 3],
+    /// Voxel indices (position / size, floored).
+    pub index: [i64; 3],
     pub rgb: [u8; 3],
     pub count: u32,
 }
@@ -210,8 +212,11 @@ impl VoxelGrid {
         for (tile, recs) in tiles {
             for r in recs {
                 let (ix, iy, iz) = unpack_key((tile << 24) | r.local as u64);
-                let o = r.off.map(|q| q as f64 / OFFSET_STEPS as f64);
+                // Decoded strictly inside the voxel (a centroid on its face would belong to
+                // the neighbour when read back).
+                let o = r.off.map(|q| (q as f64 + 0.5) / (OFFSET_STEPS as f64 + 1.0));
                 out.push(Voxel {
+                    index: [ix, iy, iz],
                     position: [(ix as f64 + o[0]) * self.size, (iy as f64 + o[1]) * self.size, (iz as f64 + o[2]) * self.size],
                     rgb: r.rgb.map(|c| ((c as u32 + 128) >> 8).min(255) as u8),
                     count: r.count as u32,
@@ -224,7 +229,7 @@ impl VoxelGrid {
 
 #[inline]
 fn quantise(v: f32) -> u16 {
-    (v.clamp(0.0, 1.0) * OFFSET_STEPS).round() as u16
+    ((v * (OFFSET_STEPS + 1.0)).floor()).clamp(0.0, OFFSET_STEPS) as u16
 }
 
 /// Packs voxel indices into a key whose order is tile-major (so a tile's voxels are
@@ -367,7 +372,8 @@ mod tests {
             let (n, s, c) = reference[&k];
             assert_eq!(v.count as usize, n);
             for i in 0..3 {
-                assert!((v.position[i] - s[i] / n as f64).abs() < 1e-6, "{v:?}");
+                // Within a few offset steps (1/65536 voxel) after many merges.
+                assert!((v.position[i] - s[i] / n as f64).abs() < 3.0 * size / 65536.0, "{v:?}");
                 assert!((v.rgb[i] as f64 - c[i] / n as f64).abs() <= 0.6, "{v:?} vs {c:?}/{n}");
             }
         }
