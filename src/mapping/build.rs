@@ -240,7 +240,7 @@ pub fn build_map(dir: &Path, opts: &MapOptions) -> Result<(MapCloud, BoxPoses, M
             debug_assert!(frame.width > 0 && frame.height > 0);
             if is_depth {
                 r.depth_frames += 1;
-                if (r.depth_frames - 1) % opts.every.max(1) as u64 != 0 {
+                if !(r.depth_frames - 1).is_multiple_of(opts.every.max(1) as u64) {
                     r.skipped_every += 1;
                     return Ok(());
                 }

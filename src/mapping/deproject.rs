@@ -92,7 +92,8 @@ pub fn deproject_frame(
     let (lo, hi) = ((filter.min_m / filter.depth_scale).ceil().max(1.0), (filter.max_m / filter.depth_scale).floor());
     let stride = filter.stride.max(1) as usize;
     let rows: Vec<usize> = (0..rays.height as usize).step_by(stride).filter(|v| v * step + rays.width as usize * 2 <= depth.len()).collect();
-    let chunks: Vec<(Vec<[f64; 3]>, Vec<[u8; 3]>)> = rows
+    type Chunk = (Vec<[f64; 3]>, Vec<[u8; 3]>);
+    let chunks: Vec<Chunk> = rows
         .par_chunks(16)
         .map(|vs| {
             let mut pts = Vec::new();

@@ -384,6 +384,28 @@ mod tests {
     }
 
     #[test]
+    fn ply_reader_survives_every_truncation_and_corrupted_headers() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("m.ply");
+        write_ply(&p, &cloud(), &EnuFrame::new(1.0, 2.0, 3.0)).unwrap();
+        let bytes = std::fs::read(&p).unwrap();
+        for n in 0..bytes.len() {
+            let r = parse_ply(&bytes[..n]);
+            assert!(r.is_err(), "truncated at {n} of {} parsed", bytes.len());
+        }
+        let mut seed = 5u64;
+        for _ in 0..2000 {
+            let mut b = bytes.clone();
+            for _ in 0..3 {
+                seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                let i = (seed >> 33) as usize % b.len();
+                b[i] = (seed >> 20) as u8;
+            }
+            let _ = parse_ply(&b);
+        }
+    }
+
+    #[test]
     fn las_header_fields_are_where_the_spec_puts_them() {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("m.las");

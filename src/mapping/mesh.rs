@@ -116,9 +116,8 @@ where
             tree.knn(p, k, nb);
             let mut c = [0f64; 3];
             for &(_, i) in nb.iter() {
-                let q = points[i as usize];
-                for a in 0..3 {
-                    c[a] += q[a] as f64;
+                for (ca, qa) in c.iter_mut().zip(points[i as usize]) {
+                    *ca += qa as f64;
                 }
             }
             let n = nb.len().max(1) as f64;
@@ -127,9 +126,9 @@ where
             for &(_, i) in nb.iter() {
                 let q = points[i as usize];
                 let d = [q[0] as f64 - c[0], q[1] as f64 - c[1], q[2] as f64 - c[2]];
-                for a in 0..3 {
-                    for b in 0..3 {
-                        m[a][b] += d[a] * d[b];
+                for (row, da) in m.iter_mut().zip(d) {
+                    for (mab, db) in row.iter_mut().zip(d) {
+                        *mab += da * db;
                     }
                 }
             }
@@ -160,15 +159,15 @@ pub fn smallest_eigenvector(mut a: [[f64; 3]; 3]) -> [f64; 3] {
             let t = if theta == 0.0 { 1.0 } else { t };
             let c = 1.0 / (t * t + 1.0).sqrt();
             let s = t * c;
-            for k in 0..3 {
-                let (akp, akq) = (a[k][p], a[k][q]);
-                a[k][p] = c * akp - s * akq;
-                a[k][q] = s * akp + c * akq;
+            for row in a.iter_mut() {
+                let (akp, akq) = (row[p], row[q]);
+                row[p] = c * akp - s * akq;
+                row[q] = s * akp + c * akq;
             }
+            let (rp, rq) = (a[p], a[q]);
             for k in 0..3 {
-                let (apk, aqk) = (a[p][k], a[q][k]);
-                a[p][k] = c * apk - s * aqk;
-                a[q][k] = s * apk + c * aqk;
+                a[p][k] = c * rp[k] - s * rq[k];
+                a[q][k] = s * rp[k] + c * rq[k];
             }
             for row in v.iter_mut() {
                 let (vp, vq) = (row[p], row[q]);

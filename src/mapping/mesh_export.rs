@@ -271,8 +271,8 @@ pub fn decimate(mesh: &Mesh, cell: f32) -> (Vec<P>, Vec<[u32; 3]>) {
                 (sums.len() - 1) as u32
             });
             let s = &mut sums[id as usize];
-            for a in 0..3 {
-                s.0[a] += v[a] as f64;
+            for (sa, va) in s.0.iter_mut().zip(v) {
+                *sa += *va as f64;
             }
             s.1 += 1;
             id

@@ -163,7 +163,7 @@ fn rtk_poses(session: &SessionReader) -> Result<BoxPoses, MappingError> {
         seen = true;
         index += 1;
         // 400 Hz orientation is finer than the 10 Hz positions need; 100 Hz keeps memory low.
-        if (index - 1) % 4 != 0 {
+        if !(index - 1).is_multiple_of(4) {
             return Ok(());
         }
         let imu = decode::imu(m.data).map_err(|e| ReaderError::Decode { path: m.path.into(), topic: m.topic.into(), index: index - 1, reason: e.to_string() })?;

@@ -308,7 +308,7 @@ fn radix_sort(v: &mut Vec<Item>, scratch: &mut Vec<Item>) {
     scratch.clear();
     scratch.resize(n, Item { key: 0, off: [0.0; 3], rgb: [0; 4] });
     for (b, h) in hist.iter().enumerate() {
-        if h.iter().any(|&c| c == n) {
+        if h.contains(&n) {
             continue;
         }
         let mut pos = [0usize; 256];
@@ -350,7 +350,8 @@ mod tests {
         // Points around an edge of tiles and the origin, several per voxel.
         let pts: Vec<[f64; 3]> = (0..50_000).map(|_| [lcg(&mut seed) * 0.3 - 0.15, lcg(&mut seed) * 0.2 + 2.5, lcg(&mut seed) * 0.05 - 0.02]).collect();
         let cols: Vec<[u8; 3]> = (0..pts.len()).map(|i| [(i % 256) as u8, (i * 7 % 256) as u8, 9]).collect();
-        let mut reference: BTreeMap<(i64, i64, i64), (usize, [f64; 3], [f64; 3])> = BTreeMap::new();
+        type Sums = (usize, [f64; 3], [f64; 3]);
+        let mut reference: BTreeMap<(i64, i64, i64), Sums> = BTreeMap::new();
         for (p, c) in pts.iter().zip(&cols) {
             let k = ((p[0] / size).floor() as i64, (p[1] / size).floor() as i64, (p[2] / size).floor() as i64);
             let e = reference.entry(k).or_insert((0, [0.0; 3], [0.0; 3]));
