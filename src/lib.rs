@@ -18,3 +18,4 @@ pub mod devices;
 pub mod decode;
 pub mod reader;
 pub mod fusion;
+pub mod mapping;

@@ -16,6 +16,9 @@ python3 -c 'import venv, ensurepip' >/dev/null 2>&1 || missing+=(python3-venv)
 [ -x /usr/bin/chromium ] || missing+=(chromium)
 command -v node >/dev/null 2>&1 || missing+=(nodejs)
 command -v npm >/dev/null 2>&1 || missing+=(npm)
+# libsdformat parses the Gazebo model `sensorbox mesh --gazebo` writes (tests/mapping.rs).
+pkg-config --exists sdformat12 2>/dev/null || missing+=(libsdformat-dev pkg-config)
+command -v g++ >/dev/null 2>&1 || missing+=(g++)
 if [ ${#missing[@]} -gt 0 ]; then
   echo "installing Debian packages: ${missing[*]}"
   as_root apt-get update -qq
@@ -27,7 +30,8 @@ fi
 venv=target/test-venv
 if [ ! -x "$venv/bin/python3" ]; then python3 -m venv "$venv"; fi
 "$venv/bin/python3" -m pip install --quiet --disable-pip-version-check \
-  mcap==1.6.0 mcap-ros2-support==0.6.0 rosbags==0.11.9 websockets==15.0.1 plyfile==1.1.2
+  mcap==1.6.0 mcap-ros2-support==0.6.0 rosbags==0.11.9 websockets==15.0.1 \
+  plyfile==1.1.5 laspy==2.7.0 numpy==2.4.6
 # playwright-core only (no browser download: it drives /usr/bin/chromium), from the lock file.
 [ -d tests/browser/node_modules/playwright-core ] || (cd tests/browser && npm ci --no-audit --no-fund --quiet)
 export PATH="$PWD/$venv/bin:$PATH"
