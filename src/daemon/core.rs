@@ -45,6 +45,10 @@ pub struct Daemon {
     /// for a new start, until every file is closed.
     stopping: Mutex<Option<Value>>,
     pub started: Instant,
+    /// The simulated vineyard's layout (ENU origin, rows) when devices are simulated: written
+    /// into each session's manifest as `config.sim_layout`, as `sensorbox sim` does, so the
+    /// reader stage can place the recorded ground truth in `w`.
+    sim_layout: Option<toml::Value>,
 }
 
 /// Free bytes for unprivileged users on the file system holding `path`.
@@ -95,6 +99,7 @@ impl Daemon {
             let now = HostTime::now();
             Arc::new(SimWorld::new(&config.sim, None, now))
         });
+        let sim_layout = world.as_ref().and_then(|w| toml::Value::try_from(&w.layout).ok());
         let devices = config
             .devices
             .iter()
@@ -112,6 +117,7 @@ impl Daemon {
             active: Mutex::new(None),
             stopping: Mutex::new(None),
             started: Instant::now(),
+            sim_layout,
         });
         daemon.recover_unfinished();
         Ok(daemon)
@@ -178,6 +184,9 @@ impl Daemon {
         manifest.config = toml::Table::try_from(&self.config).unwrap_or_default();
         manifest.session.simulated = self.config.devices.iter().any(|d| d.kind.as_str().starts_with("sim-"));
         manifest.session.seed = manifest.session.simulated.then_some(self.config.sim.seed);
+        if let Some(layout) = &self.sim_layout {
+            manifest.config.insert("sim_layout".into(), layout.clone());
+        }
         let mut plans = Vec::new();
         for d in &self.devices {
             let desc = d.desc.lock().unwrap().clone();
