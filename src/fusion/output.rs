@@ -21,7 +21,7 @@ use crate::session::writer::{DeviceWriter, StreamDef, WriterOptions};
 use super::input::FusionError;
 
 /// Topic of the geodetic origin of `w` in `eif.mcap`.
-pub const ORIGIN_TOPIC: &str = "/eif/origin";
+pub const ORIGIN_TOPIC: &str = crate::reader::session::FUSED_ORIGIN_TOPIC;
 
 fn io(path: &Path, what: &str) -> impl FnOnce(std::io::Error) -> FusionError {
     let path = path.to_path_buf();

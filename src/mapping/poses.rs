@@ -95,24 +95,18 @@ fn sim_origin(session: &SessionReader) -> Option<EnuFrame> {
     Some(EnuFrame::new(f("origin_lat_deg")?, f("origin_lon_deg")?, f("origin_height_m")?))
 }
 
-/// The origin the fusion wrote with its trajectory: MCAP metadata `enu_origin` in `eif.mcap`
-/// with `lat_deg`, `lon_deg`, `height_m` (absent: the first good fix, as the fusion anchors `w`).
+/// The origin the fusion wrote with its trajectory: the one `/eif/origin` NavSatFix in
+/// `eif.mcap` (absent: `None`, and the caller uses the first good fix, as the fusion does).
 fn fused_origin(session: &SessionReader) -> Result<Option<EnuFrame>, MappingError> {
-    struct Meta(Option<EnuFrame>);
-    impl crate::session::inspect::ScanVisitor for Meta {
-        fn metadata(&mut self, m: &mcap::records::Metadata) -> Result<(), crate::session::inspect::Stop> {
-            if m.name == "enu_origin" {
-                let f = |k: &str| m.metadata.get(k).and_then(|v| v.parse::<f64>().ok());
-                if let (Some(a), Some(b), Some(c)) = (f("lat_deg"), f("lon_deg"), f("height_m")) {
-                    self.0 = Some(EnuFrame::new(a, b, c));
-                }
-            }
-            Ok(())
+    let mut origin = None;
+    session.read_device(FUSED_TRAJECTORY_FILE.trim_end_matches(".mcap"), &[crate::reader::session::FUSED_ORIGIN_TOPIC], |m| {
+        let f = decode::nav_sat_fix(m.data).map_err(|e| ReaderError::Decode { path: m.path.into(), topic: m.topic.into(), index: 0, reason: e.to_string() })?;
+        if f.latitude.is_finite() && f.longitude.is_finite() && f.altitude.is_finite() {
+            origin.get_or_insert(EnuFrame::new(f.latitude, f.longitude, f.altitude));
         }
-    }
-    let mut v = Meta(None);
-    crate::session::inspect::scan_file(&session.dir.join(FUSED_TRAJECTORY_FILE), &mut v).map_err(ReaderError::from)?;
-    Ok(v.0)
+        Ok(())
+    })?;
+    Ok(origin)
 }
 
 /// A fix usable as the origin: RTK (status GBAS) with a horizontal standard deviation below

@@ -14,6 +14,9 @@ use crate::session::manifest::{Manifest, ManifestError};
 pub const FUSED_TRAJECTORY_FILE: &str = "eif.mcap";
 /// Topic of the fused trajectory: `nav_msgs/Odometry` of `sb` in `w`.
 pub const FUSED_TRAJECTORY_TOPIC: &str = "/eif/odom";
+/// Topic of the geodetic origin of `w` in the fused trajectory file (`sensor_msgs/NavSatFix`,
+/// one message): what every georeferenced output of the reader stage anchors to.
+pub const FUSED_ORIGIN_TOPIC: &str = "/eif/origin";
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReaderError {
