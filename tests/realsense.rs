@@ -188,10 +188,12 @@ fn imported_bags_arrive_in_the_session_unchanged() {
     for ((seq, _, data), w) in odom.iter().zip(want) {
         let o = cdr::odometry(data).unwrap();
         assert_eq!(*seq as u64, w["frame_number"].as_u64().unwrap());
-        let v3 = |k: &str| Vec3::new(f32_of(&w[k][0]), f32_of(&w[k][1]), f32_of(&w[k][2]));
+        // What the bag holds is in the SDK's axes (x right, y up, z back); the session's in
+        // ROS axes (x forward, y left, z up): (-z, -x, y).
+        let v3 = |k: &str| Vec3::new(-f32_of(&w[k][2]), -f32_of(&w[k][0]), f32_of(&w[k][1]));
         assert_eq!(o.position, v3("translation"));
         let q = &w["rotation_xyzw"];
-        let rot = Quat { w: f32_of(&q[3]), x: f32_of(&q[0]), y: f32_of(&q[1]), z: f32_of(&q[2]) };
+        let rot = Quat { w: f32_of(&q[3]), x: -f32_of(&q[2]), y: -f32_of(&q[0]), z: f32_of(&q[1]) };
         assert_eq!(o.orientation, rot);
         assert!((o.linear_velocity - rot.conj().rotate(v3("velocity"))).norm() < 1e-12);
         let (tc, mc) = (w["tracker_confidence"].as_i64().unwrap() as i32, w["mapper_confidence"].as_i64().unwrap() as i32);

@@ -311,19 +311,25 @@ impl FrameMapper {
         let dt = device_time(p.domain, p.timestamp_ms)?;
         let host = self.clock.host(p.timestamp_ms, p.domain, &p.metadata)?;
         let stamp_ns = self.stamp(StreamKind::Pose, dt, host);
-        let [x, y, z, w] = p.rotation.map(|c| c as f64);
-        let orientation = Quat { w, x, y, z };
-        let v3 = |a: [f32; 3]| Vec3::from_array(a.map(|c| c as f64));
+        // The SDK's T265 axes are x right, y up, z backward; the recorded pose is in the ROS
+        // convention (x forward, y left, z up; REP 103), as realsense-ros publishes it and as
+        // the simulated T265, the mount in `sb` and the fusion assume: v_ros = (-z, -x, y).
+        // The same change of axes applies to the odometry frame and the pose frame, so the
+        // quaternion's vector part maps like a vector and w stays.
+        let ros = |a: [f32; 3]| Vec3::new(-(a[2] as f64), -(a[0] as f64), a[1] as f64);
+        let [x, y, z, w] = p.rotation;
+        let v = ros([x, y, z]);
+        let orientation = Quat { w: w as f64, x: v.x, y: v.y, z: v.z };
         let (pose_cov, twist_cov) = pose_covariance(p.tracker, p.mapper);
         // The SDK gives velocities in the odometry frame; nav_msgs/Odometry's twist is in the
         // child (pose) frame.
         let odom = Odometry {
             child_frame_id: self.pose_frame.clone(),
-            position: v3(p.translation),
+            position: ros(p.translation),
             orientation,
             pose_cov,
-            linear_velocity: orientation.conj().rotate(v3(p.velocity)),
-            angular_velocity: orientation.conj().rotate(v3(p.angular_velocity)),
+            linear_velocity: orientation.conj().rotate(ros(p.velocity)),
+            angular_velocity: orientation.conj().rotate(ros(p.angular_velocity)),
             twist_cov,
         };
         out.push(Sample { stream: self.odom.clone(), seq: p.frame_number, device_time: dt, host_time: host, stamp_ns, frame_id: self.odom_frame.clone(), payload: Payload::Odometry(odom) });
@@ -692,11 +698,12 @@ mod tests {
             timestamp_ms: 1000.0,
             domain: ClockDomain::HardwareClock,
             metadata: FrameMetadata::default(),
+            // SDK axes (x right, y up, z back): yawed 90° left about up, moving forward (-z).
             translation: [1.0, 2.0, 3.0],
-            velocity: [1.0, 0.0, 0.0],
+            velocity: [0.0, 0.0, -1.0],
             acceleration: [0.0; 3],
-            rotation: [0.0, 0.0, (a / 2.0).sin(), (a / 2.0).cos()],
-            angular_velocity: [0.0, 0.0, 0.5],
+            rotation: [0.0, (a / 2.0).sin(), 0.0, (a / 2.0).cos()],
+            angular_velocity: [0.0, 0.5, 0.0],
             angular_acceleration: [0.0; 3],
             tracker: Confidence::High,
             mapper: Confidence::Low,
@@ -709,9 +716,12 @@ mod tests {
         assert_eq!(out[1].host_time.real_ns, 5_005_000_000);
         assert_eq!(out[0].device_time, DeviceTime { domain: TimeDomain::Device, ns: 1_000_000_000 });
         let Payload::Odometry(o) = &out[0].payload else { panic!() };
-        assert_eq!(o.position, Vec3::new(1.0, 2.0, 3.0));
-        // Yawed by 90°: odometry-frame +x velocity is -y in the pose frame.
+        // In ROS axes (x forward, y left, z up): (-z, -x, y).
+        assert_eq!(o.position, Vec3::new(-3.0, -1.0, 2.0));
+        assert!((o.orientation.to_euler().2 - std::f64::consts::FRAC_PI_2).abs() < 1e-6, "a yaw about up: {:?}", o.orientation.to_euler());
+        // Yawed by 90°: odometry-frame +x (forward) velocity is -y in the pose frame.
         assert!((o.linear_velocity - Vec3::new(0.0, -1.0, 0.0)).norm() < 1e-6, "{:?}", o.linear_velocity);
+        assert!((o.angular_velocity - Vec3::new(0.0, 0.0, 0.5)).norm() < 1e-6, "yaw rate about up: {:?}", o.angular_velocity);
         assert_eq!(o.pose_cov[0], 1.0); // min(high, low) = low: 0.01 * 10^2
         assert_eq!(o.twist_cov[0], 0.0001);
     }
