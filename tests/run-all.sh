@@ -43,9 +43,10 @@ cargo test --workspace --locked --features sensorbox/foxglove "$@"
 
 # RealSense (feature `realsense`): librealsense2 runtimes built from the PyPI wheels, then the
 # bag-playback tests through the real SDK on 2.53.1 (T265-capable, via the rs2_create_context
-# shim) and the driver crate's on 2.56.5 (own target dir: realsense-sys links one runtime).
+# shim) and the driver crate's on 2.56.5 (the change of PKG_CONFIG_PATH rebuilds realsense-sys
+# and the crates above it against that runtime; the tests assert which runtime they ran on).
 tests/setup-realsense.sh 2.53.1 2.56.5
 rs() { local d="$PWD/target/realsense-sdk/$1/lib"; shift; env PKG_CONFIG_PATH="$d/pkgconfig" LD_LIBRARY_PATH="$d" "$@"; }
 rs 2.53.1 cargo test --locked -p sensorbox-realsense --features sdk
 rs 2.53.1 cargo test --locked --features realsense --test realsense
-rs 2.56.5 env CARGO_TARGET_DIR=target/rs-2.56.5 cargo test --locked -p sensorbox-realsense --features sdk
+rs 2.56.5 cargo test --locked -p sensorbox-realsense --features sdk
