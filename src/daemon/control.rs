@@ -128,7 +128,7 @@ fn read_line(reader: &mut BufReader<UnixStream>) -> Result<Option<Vec<u8>>, Stri
 
 fn client(stream: UnixStream, daemon: Arc<Daemon>) {
     let (uid, pid) = peer(&stream);
-    info!(uid, pid, "control client connected");
+    debug!(uid, pid, "control client connected");
     let who = format!("unix uid={} pid={}", uid.map_or("?".into(), |u| u.to_string()), pid.map_or("?".into(), |p| p.to_string()));
     let Ok(mut out) = stream.try_clone() else { return };
     let _ = out.set_write_timeout(Some(Duration::from_secs(5)));
