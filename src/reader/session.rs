@@ -94,55 +94,32 @@ impl SessionReader {
     /// Reads every message on `topics` (all topics when empty), file by file in each device's
     /// order, devices in name order. Messages of one device arrive in file order (log time);
     /// a caller that needs a global time order merges by `log_time` or `header.stamp`.
-    pub fn read<F>(&self, topics: &[&str], mut f: F) -> Result<ReadLosses, ReaderError>
+    pub fn read<F>(&self, topics: &[&str], f: F) -> Result<ReadLosses, ReaderError>
     where
         F: FnMut(&Message<'_>) -> Result<(), ReaderError>,
     {
-        let mut losses = ReadLosses::default();
-        for (device, paths) in &self.files {
-            for path in paths {
-                let mut v = Visitor { device, path, topics, f: &mut f, error: None };
-                let scan = inspect::scan_file(path, &mut v)?;
-                if let Some(e) = v.error {
-                    return Err(e);
-                }
-                if let Some(loss) = scan.loss.as_ref().filter(|l| l.lost_anything()) {
-                    losses.files.push((path.clone(), format!("{loss:?}")));
-                }
-            }
-        }
-        Ok(losses)
+        self.read_files(None, topics, false, f)
     }
-}
 
-impl SessionReader {
     /// [`Self::read`] restricted to one device's files.
-    pub fn read_device<F>(&self, device: &str, topics: &[&str], mut f: F) -> Result<ReadLosses, ReaderError>
+    pub fn read_device<F>(&self, device: &str, topics: &[&str], f: F) -> Result<ReadLosses, ReaderError>
     where
         F: FnMut(&Message<'_>) -> Result<(), ReaderError>,
     {
-        let mut losses = ReadLosses::default();
-        for (name, paths) in self.files.iter().filter(|(n, _)| n == device) {
-            for path in paths {
-                let mut v = Visitor { device: name, path, topics, f: &mut f, error: None };
-                let scan = inspect::scan_file(path, &mut v)?;
-                if let Some(e) = v.error {
-                    return Err(e);
-                }
-                if let Some(loss) = scan.loss.as_ref().filter(|l| l.lost_anything()) {
-                    losses.files.push((path.clone(), format!("{loss:?}")));
-                }
-            }
-        }
-        Ok(losses)
+        self.read_files(Some(device), topics, false, f)
     }
-}
 
-impl SessionReader {
     /// [`Self::read`] for a partial session: a file that cannot be read at all (empty, not
     /// MCAP, unreadable) is skipped and reported in the losses with its error, instead of
     /// failing the read; `device` restricts the read to one device's files.
-    pub fn read_tolerant<F>(&self, device: Option<&str>, topics: &[&str], mut f: F) -> Result<ReadLosses, ReaderError>
+    pub fn read_tolerant<F>(&self, device: Option<&str>, topics: &[&str], f: F) -> Result<ReadLosses, ReaderError>
+    where
+        F: FnMut(&Message<'_>) -> Result<(), ReaderError>,
+    {
+        self.read_files(device, topics, true, f)
+    }
+
+    fn read_files<F>(&self, device: Option<&str>, topics: &[&str], skip_unreadable: bool, mut f: F) -> Result<ReadLosses, ReaderError>
     where
         F: FnMut(&Message<'_>) -> Result<(), ReaderError>,
     {
@@ -161,7 +138,8 @@ impl SessionReader {
                         }
                     }
                     // The error names the file itself; keep only what went wrong.
-                    Err(e) => losses.files.push((path.clone(), format!("not read ({})", e.to_string().trim_start_matches(&format!("{}: ", path.display()))))),
+                    Err(e) if skip_unreadable => losses.files.push((path.clone(), format!("not read ({})", e.to_string().trim_start_matches(&format!("{}: ", path.display()))))),
+                    Err(e) => return Err(e.into()),
                 }
             }
         }
