@@ -343,9 +343,12 @@ fn many_and_slow_viewers_cost_the_recording_no_sample() {
         let stdout = String::from_utf8_lossy(&out.stdout);
         assert!(out.status.success(), "Foxglove client:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
         let v: Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
-        // Every topic of the recording was advertised, and the IMU came at its full rate.
+        // Every topic of the recording was advertised and the IMU flowed (more than a second of
+        // it). Its full rate is not asserted: the client runs at the lowest priority on a shared
+        // machine and, as designed, a slow viewer loses its own copies (the recording's zero
+        // drops below is what matters); the rate on a quiet machine is measured in the bench.
         assert!(v["channels"].as_u64().unwrap() >= 30, "{v}");
-        assert!(v["decoded"]["/imu/data"].as_u64().unwrap() > 200 * (seconds - 5), "{v}");
+        assert!(v["decoded"]["/imu/data"].as_u64().unwrap() > 400, "{v}");
     }
     assert_no_drops(stopped["dir"].as_str().unwrap());
 }
