@@ -5,6 +5,7 @@
 //! recorder) <- the CLI. Device drivers live in their own crates under `drivers/`.
 
 pub mod geom;
+pub mod disk;
 pub mod sample;
 pub mod session;
 pub mod sim;

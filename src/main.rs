@@ -201,7 +201,8 @@ struct MapArgs {
     /// Also write map.pcd (PCL).
     #[arg(long)]
     pcd: bool,
-    /// Memory budget of the voxel grid, GiB.
+    /// Memory the mapping may use, GiB: beyond it less 1 GiB for buffers, the voxel grid spills
+    /// sorted runs into the output folder (more disk traffic, same map).
     #[arg(long, default_value_t = 3.0)]
     max_memory_gb: f64,
 }
@@ -324,7 +325,7 @@ fn parse_range(s: &str) -> Result<(f64, f64)> {
 }
 
 fn map_cmd(a: &MapArgs) -> Result<ExitCode> {
-    use sensorbox::mapping::build::{build_map, write_map, MapOptions};
+    use sensorbox::mapping::build::{grid_budget_for, make_map, MapOptions};
     let (min_range_m, max_range_m) = parse_range(&a.range)?;
     if !(a.max_memory_gb.is_finite() && a.max_memory_gb > 0.0) {
         bail!("--max-memory-gb {}: must be positive", a.max_memory_gb);
@@ -339,12 +340,12 @@ fn map_cmd(a: &MapArgs) -> Result<ExitCode> {
         max_range_m,
         every: a.every,
         poses: a.poses,
-        memory_budget: (a.max_memory_gb * (1u64 << 30) as f64) as usize,
+        memory_budget: grid_budget_for((a.max_memory_gb * (1u64 << 30) as f64) as usize),
         ..MapOptions::default()
     };
-    let (cloud, poses, mut report) = build_map(&a.session, &opts)?;
-    write_map(&a.out, &cloud, &poses, &mut report, a.pcd)?;
-    println!("map: {} voxels from {} points ({} poses) in {}", report.voxels, report.points_in, report.poses, a.out.display());
+    let report = make_map(&a.session, &a.out, &opts, a.pcd)?;
+    let spilled = if report.spill_runs > 0 { format!(", the grid spilled {} runs ({:.1} GB)", report.spill_runs, report.spill_bytes as f64 / 1e9) } else { String::new() };
+    println!("map: {} voxels from {} points ({} poses) in {}{spilled}", report.voxels, report.points_in, report.poses, a.out.display());
     Ok(ExitCode::SUCCESS)
 }
 
@@ -618,8 +619,7 @@ fn demo(out: PathBuf, duration: f64, profile: SimProfile, seed: u64) -> Result<E
         use sensorbox::mapping::{build, poses::PoseSource};
         let poses = if session.join(sensorbox::reader::session::FUSED_TRAJECTORY_FILE).is_file() { PoseSource::Eif } else { PoseSource::Rtk };
         let map_dir = session.join("map");
-        let (cloud, box_poses, mut map_report) = build::build_map(&session, &build::MapOptions { poses, ..Default::default() })?;
-        build::write_map(&map_dir, &cloud, &box_poses, &mut map_report, false)?;
+        let map_report = build::make_map(&session, &map_dir, &build::MapOptions { poses, ..Default::default() }, false)?;
         println!("\nmap ({} poses): {} voxels in {} (map.ply, map.las, map_rgb.png, map_grvi.png, map_elevation.png)", poses.as_str(), map_report.voxels, map_dir.display());
     }
     Ok(ExitCode::SUCCESS)

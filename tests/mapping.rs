@@ -213,6 +213,41 @@ fn fused_poses_map_close_to_true_poses() {
     assert!(mean <= 0.025 && p95 <= 0.06, "mean {mean} p95 {p95}");
 }
 
+/// The out-of-core path: a memory target that leaves the grid ~20 MB makes it spill several
+/// runs to disk; the map must be the in-memory map (same voxels; means within the rounding of
+/// partial means merged in another order) and leave no run behind.
+#[test]
+fn a_map_that_spills_to_disk_equals_the_map_held_in_memory() {
+    let s = session();
+    let (mem, disk) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    for (out, extra) in [(mem.path(), vec![]), (disk.path(), vec!["--max-memory-gb", "1.02"])] {
+        let mut args = vec!["--poses", "ground-truth", "--pcd"];
+        args.extend(extra);
+        let o = map(s, out, &args);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    let (jm, jd) = (map_json(mem.path()), map_json(disk.path()));
+    assert_eq!(jm["spill_runs"].as_u64(), Some(0), "{jm}");
+    assert!(jd["spill_runs"].as_u64().unwrap() >= 3, "expected several runs: {jd}");
+    assert_eq!(jm["voxels"], jd["voxels"]);
+    let (a, b) = (read_ply(&mem.path().join("map.ply")).unwrap(), read_ply(&disk.path().join("map.ply")).unwrap());
+    assert_eq!(a.positions.len(), b.positions.len());
+    let (ca, cb) = (a.rgb.unwrap(), b.rgb.unwrap());
+    for i in 0..a.positions.len() {
+        for k in 0..3 {
+            // 0.01 m voxels: a few 1/65536 offset steps apart at most.
+            assert!((a.positions[i][k] - b.positions[i][k]).abs() < 2e-6, "point {i}: {:?} vs {:?}", a.positions[i], b.positions[i]);
+            assert!(ca[i][k].abs_diff(cb[i][k]) <= 1, "point {i}: {:?} vs {:?}", ca[i], cb[i]);
+        }
+    }
+    for f in ["map.las", "map.pcd"] {
+        assert_eq!(std::fs::metadata(mem.path().join(f)).unwrap().len(), std::fs::metadata(disk.path().join(f)).unwrap().len(), "{f}");
+    }
+    for d in [mem.path(), disk.path()] {
+        assert!(!std::fs::read_dir(d).unwrap().any(|e| e.unwrap().file_name().to_string_lossy().starts_with(".voxel-spill")), "spill runs left in {}", d.display());
+    }
+}
+
 #[test]
 fn bad_input_gives_clear_errors() {
     let s = session();
@@ -229,9 +264,12 @@ fn bad_input_gives_clear_errors() {
         assert!(!o.status.success());
         assert!(stderr(&o).contains("must be positive"), "{v}: {}", stderr(&o));
     }
-    let o = map(s, out.path(), &["--poses", "ground-truth", "--voxel", "0.0001"]);
+    // A voxel so small the grid's keys cannot reach the scene (the memory never limits it: the
+    // grid spills to disk; the disk is checked as frames go by, see the unit tests).
+    let o = map(s, out.path(), &["--poses", "ground-truth", "--voxel", "0.000001"]);
     assert!(!o.status.success());
-    assert!(stderr(&o).contains("memory budget"), "{}", stderr(&o));
+    assert!(stderr(&o).contains("beyond the grid's extent") && stderr(&o).contains("use a larger --voxel"), "{}", stderr(&o));
+    assert!(!std::fs::read_dir(out.path()).unwrap().any(|e| e.unwrap().file_name().to_string_lossy().starts_with(".voxel-spill")), "a failed map left its spill folder");
     // Depth range where nothing is: every frame is empty.
     let o = map(s, out.path(), &["--poses", "ground-truth", "--range", "25..26"]);
     assert!(!o.status.success());

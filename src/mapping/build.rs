@@ -1,6 +1,8 @@
 //! `sensorbox map`: every depth frame of the chosen cameras, deprojected, coloured, moved to
-//! `w` at its own timestamp and accumulated into one voxel grid, streaming (one frame of each
-//! stream in memory at a time, plus the grid).
+//! `w` at its own timestamp and accumulated into one voxel grid, streaming: one frame of each
+//! stream in memory at a time, the grid within its memory budget (beyond it the grid spills
+//! sorted runs into the output folder), and an output stage that reads the finished grid twice
+//! (ground estimate, then the files and renders) without holding the cloud.
 
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
@@ -14,11 +16,11 @@ use crate::reader::session::SessionReader;
 use crate::sample::PixelFormat;
 use crate::session::ros2::decode;
 
-use super::cloud::MapCloud;
+use super::cloud::{grvi, voxel_position_f32, GroundEstimator, MapPoint};
 use super::deproject::{deproject_frame, ColorView, DepthFilter, RayTable};
 use super::poses::{self, BoxPoses, PoseSource};
-use super::render::{render_top, Panel};
-use super::voxel::{VoxelGrid, BYTES_PER_VOXEL};
+use super::render::{Panel, TopRenderer};
+use super::voxel::{FinishedGrid, VoxelGrid, RUN_RECORD_BYTES};
 use super::{io, MappingError};
 
 #[derive(Debug, Clone)]
@@ -33,10 +35,23 @@ pub struct MapOptions {
     /// Use every N-th pixel in both directions.
     pub pixel_stride: u32,
     pub poses: PoseSource,
-    /// Memory for the merged voxels, bytes.
+    /// Memory for the merged voxels before the grid spills them, bytes (see
+    /// [`grid_budget_for`]).
     pub memory_budget: usize,
     /// Points buffered before a sort-and-merge.
     pub batch_points: usize,
+    /// Folder the grid spills runs into beyond its budget (`None`: beyond it is an error).
+    pub spill_dir: Option<PathBuf>,
+}
+
+/// Memory the mapping uses besides the voxel grid's budget: the point buffer and its sort
+/// scratch (2 x 8 M items of 24 bytes), frames in flight, the output stage's chunk, ground
+/// histograms and the render raster (4096^2 x 13 bytes). Peak figures: BENCHMARKS.md.
+pub const MEMORY_RESERVE: usize = 1 << 30;
+
+/// The voxel grid's budget for a total memory target.
+pub fn grid_budget_for(total_bytes: usize) -> usize {
+    total_bytes.saturating_sub(MEMORY_RESERVE).max(16 << 20)
 }
 
 impl Default for MapOptions {
@@ -49,16 +64,45 @@ impl Default for MapOptions {
             every: 1,
             pixel_stride: 1,
             poses: PoseSource::Eif,
-            memory_budget: 3 << 30,
+            memory_budget: grid_budget_for(DEFAULT_MEMORY),
             batch_points: 8 << 20,
+            spill_dir: None,
         }
     }
 }
 
-/// Surface seen per metre of travel at most, per metre of range (both sides of the box, ground
-/// and canopy), times two for the thickness depth noise gives surfaces: the estimate behind
-/// the up-front memory check.
-const AREA_PER_METRE_PER_RANGE: f64 = 4.0;
+/// Default total memory target of `sensorbox map` (`--max-memory-gb`).
+pub const DEFAULT_MEMORY: usize = 3 << 30;
+
+/// Bytes each map voxel takes in the output files: PLY 23, LAS 44, PCD 16 when asked for.
+fn output_bytes_per_voxel(pcd: bool) -> u64 {
+    23 + 44 + if pcd { 16 } else { 0 }
+}
+
+/// Checks that the voxels projected for the whole session fit on the disk of `dir`: the runs
+/// still to spill and the output files. `done` of `total` depth frames gave `records` voxel
+/// records so far (`spilled` bytes of them already on disk).
+fn check_disk(dir: &Path, voxel_m: f64, records: u64, spilled: u64, done: u64, total: u64, pcd: bool) -> Result<(), MappingError> {
+    let Some(free) = crate::disk::free_bytes(dir) else { return Ok(()) };
+    match disk_shortfall(free, records, spilled, done, total, pcd) {
+        None => Ok(()),
+        Some((projected, need)) => Err(MappingError::DiskTooSmall {
+            dir: dir.into(),
+            voxel_m,
+            voxels: projected,
+            need_gb: need / 1e9,
+            free_gb: free as f64 / 1e9,
+            basis: format!("projected from {done} of {total} depth frames"),
+        }),
+    }
+}
+
+/// (projected voxels, bytes still needed) when they exceed `free`.
+fn disk_shortfall(free: u64, records: u64, spilled: u64, done: u64, total: u64, pcd: bool) -> Option<(f64, f64)> {
+    let projected = records as f64 * total as f64 / done.max(1) as f64;
+    let need = projected * (RUN_RECORD_BYTES as u64 + output_bytes_per_voxel(pcd)) as f64 - spilled as f64;
+    (need > free as f64).then_some((projected, need))
+}
 
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct CameraReport {
@@ -84,7 +128,10 @@ pub struct MapReport {
     pub cameras: Vec<CameraReport>,
     pub points_in: u64,
     pub voxels: usize,
-    pub estimated_voxels: f64,
+    /// Runs the voxel grid spilled to disk (0: it stayed in memory) and their bytes.
+    pub spill_runs: usize,
+    pub spill_bytes: u64,
+    pub ground_cells: usize,
     pub losses: Vec<String>,
     pub outputs: Vec<String>,
     pub utm_epsg: Option<u32>,
@@ -149,8 +196,11 @@ struct Frame {
     data: Vec<u8>,
 }
 
-/// Builds the map of a session; the grid and the poses it used.
-pub fn build_map(dir: &Path, opts: &MapOptions) -> Result<(MapCloud, BoxPoses, MapReport), MappingError> {
+/// Builds the voxel grid of a session; the finished grid and the poses it used. With
+/// `opts.spill_dir` the grid spills there beyond its budget, and the projected size of the
+/// map is checked against that disk's free space as frames go by (`pcd`: map.pcd will be
+/// written too).
+pub fn build_map(dir: &Path, opts: &MapOptions, pcd: bool) -> Result<(FinishedGrid, BoxPoses, MapReport), MappingError> {
     if !(opts.voxel_m.is_finite() && opts.voxel_m > 0.0) {
         return Err(MappingError::Voxel(super::voxel::VoxelError::BadSize(opts.voxel_m)));
     }
@@ -161,17 +211,14 @@ pub fn build_map(dir: &Path, opts: &MapOptions) -> Result<(MapCloud, BoxPoses, M
     let cams = cameras(&session, &opts.cameras)?;
     let poses = poses::load(&session, opts.poses)?;
     let path_length = poses.path_length();
-    let estimated = (path_length + 2.0 * opts.max_range_m) * AREA_PER_METRE_PER_RANGE * opts.max_range_m / (opts.voxel_m * opts.voxel_m);
-    if estimated * BYTES_PER_VOXEL as f64 > opts.memory_budget as f64 {
-        return Err(MappingError::TooFine {
-            voxel_m: opts.voxel_m,
-            estimated_voxels: estimated,
-            need_mb: estimated * BYTES_PER_VOXEL as f64 / 1048576.0,
-            budget_mb: (opts.memory_budget >> 20) as u64,
-        });
-    }
-    info!(session = %dir.display(), poses = opts.poses.as_str(), path_m = format!("{path_length:.1}"), cameras = cams.len(), "mapping");
+    // Depth frames the session holds (the manifest's counts; 0 when a crash left them out,
+    // and then the disk is only checked by the writes themselves).
+    let total_frames: u64 = cams.iter().map(|c| session.manifest.streams.get(&c.depth_topic).map_or(0, |s| s.messages)).sum::<u64>() / opts.every.max(1) as u64;
+    info!(session = %dir.display(), poses = opts.poses.as_str(), path_m = format!("{path_length:.1}"), cameras = cams.len(), depth_frames = total_frames, "mapping");
     let mut grid = VoxelGrid::new(opts.voxel_m, opts.batch_points, opts.memory_budget)?;
+    if let Some(d) = &opts.spill_dir {
+        grid = grid.spill_to(d)?;
+    }
     let mut report = MapReport {
         session: dir.to_path_buf(),
         poses: opts.poses.as_str().into(),
@@ -179,9 +226,9 @@ pub fn build_map(dir: &Path, opts: &MapOptions) -> Result<(MapCloud, BoxPoses, M
         voxel_m: opts.voxel_m,
         range_m: [opts.min_range_m, opts.max_range_m],
         path_length_m: path_length,
-        estimated_voxels: estimated,
         ..Default::default()
     };
+    let mut frames_done = 0u64;
     let filter = DepthFilter { depth_scale: 0.0, min_m: opts.min_range_m, max_m: opts.max_range_m, stride: opts.pixel_stride };
     let mut pts = Vec::new();
     let mut cols = Vec::new();
@@ -212,6 +259,14 @@ pub fn build_map(dir: &Path, opts: &MapOptions) -> Result<(MapCloud, BoxPoses, M
             r.used += 1;
             r.points += pts.len() as u64;
             grid.add_points(&pts, &cols)?;
+            frames_done += 1;
+            // From 5 % of the frames on, the projection is a fair guess (cameras come one after
+            // the other; the grid counts a voxel once per run, so it errs large).
+            if let Some(d) = &opts.spill_dir {
+                if total_frames > 0 && frames_done.is_multiple_of(64) && frames_done * 20 >= total_frames {
+                    check_disk(d, opts.voxel_m, grid.records(), grid.spilled_bytes(), frames_done, total_frames, pcd)?;
+                }
+            }
             Ok(())
         };
         let mut index = 0u64;
@@ -280,25 +335,82 @@ pub fn build_map(dir: &Path, opts: &MapOptions) -> Result<(MapCloud, BoxPoses, M
         let frames: u64 = report.cameras.iter().map(|c| c.depth_frames).sum();
         return Err(MappingError::NoPoints { session: dir.to_path_buf(), frames, detail: serde_json::to_string(&report.cameras).unwrap_or_default() });
     }
-    let voxels = grid.finish()?;
-    report.voxels = voxels.len();
-    info!(points = report.points_in, voxels = report.voxels, "voxel grid done");
-    let cloud = MapCloud::from_voxels(&voxels, opts.voxel_m);
-    Ok((cloud, poses, report))
+    let grid = grid.finish_stream()?;
+    report.voxels = grid.len_hint();
+    report.spill_runs = grid.runs();
+    report.spill_bytes = grid.spilled_bytes();
+    info!(points = report.points_in, voxel_records = report.voxels, spill_runs = report.spill_runs, spill_mb = report.spill_bytes >> 20, "voxel grid done");
+    Ok((grid, poses, report))
 }
 
+/// Points handed to the LAS writer at once (projected to UTM over all cores).
+const OUTPUT_CHUNK: usize = 1 << 20;
+
 /// Writes the map files into `out`: `map.ply`, `map.las`, optional `map.pcd`, the three
-/// top-view renders, `map_path.csv` (where the box was) and `map.json` (the report).
-pub fn write_map(out: &Path, cloud: &MapCloud, poses: &BoxPoses, report: &mut MapReport, pcd: bool) -> Result<(), MappingError> {
+/// top-view renders, `map_path.csv` (where the box was) and `map.json` (the report). Reads the
+/// grid twice: count, bounds and ground first (the file headers and the heights need them),
+/// then every point into every output at once.
+pub fn write_map(out: &Path, grid: &FinishedGrid, poses: &BoxPoses, report: &mut MapReport, pcd: bool) -> Result<(), MappingError> {
     std::fs::create_dir_all(out).map_err(|source| io::MapIoError::Io { path: out.into(), source })?;
+    let size = grid.voxel_size();
+    let mut n = 0u64;
+    let mut lo = [f32::INFINITY; 3];
+    let mut hi = [f32::NEG_INFINITY; 3];
+    let mut ground = GroundEstimator::default();
+    grid.try_for_each(|v| {
+        let p = voxel_position_f32(&v, size);
+        for k in 0..3 {
+            lo[k] = lo[k].min(p[k]);
+            hi[k] = hi[k].max(p[k]);
+        }
+        ground.add(p);
+        n += 1;
+        Ok::<(), MappingError>(())
+    })?;
+    if n == 0 {
+        (lo, hi) = ([0.0; 3], [0.0; 3]);
+    }
+    report.voxels = n as usize;
+    report.ground_cells = ground.cells();
+    // Only the files are still to write (the runs, if any, are on disk already).
+    if let Some(free) = crate::disk::free_bytes(out) {
+        let need = n * output_bytes_per_voxel(pcd);
+        if need > free {
+            return Err(MappingError::DiskTooSmall { dir: out.into(), voxel_m: size, voxels: n as f64, need_gb: need as f64 / 1e9, free_gb: free as f64 / 1e9, basis: "the finished grid".into() });
+        }
+    }
+    let ground = ground.finish();
     let o = &poses.origin;
-    io::write_ply(&out.join("map.ply"), cloud, o)?;
+    let mut ply = io::PlyWriter::create(&out.join("map.ply"), n, o)?;
+    let mut las = io::LasWriter::create(&out.join("map.las"), n, o)?;
+    let mut pcd_w = if pcd { Some(io::PcdWriter::create(&out.join("map.pcd"), n)?) } else { None };
+    let pixel = (report.voxel_m * 2.0).max(0.01);
+    let mut renderer = TopRenderer::new(lo, hi, pixel, 2.5);
+    let mut chunk: Vec<MapPoint> = Vec::with_capacity(OUTPUT_CHUNK.min(n as usize));
+    grid.try_for_each(|v| {
+        let position = voxel_position_f32(&v, size);
+        let p = MapPoint { position, rgb: v.rgb, grvi: grvi(v.rgb), height: ground.height(position) };
+        ply.push(&p)?;
+        if let Some(w) = pcd_w.as_mut() {
+            w.push(&p)?;
+        }
+        renderer.add(&p);
+        chunk.push(p);
+        if chunk.len() == OUTPUT_CHUNK {
+            las.push_chunk(&chunk)?;
+            chunk.clear();
+        }
+        Ok::<(), MappingError>(())
+    })?;
+    las.push_chunk(&chunk)?;
+    drop(chunk);
+    ply.finish()?;
     report.outputs.push("map.ply".into());
-    let zone = io::write_las(&out.join("map.las"), cloud, o)?;
+    let zone = las.finish()?;
     report.utm_epsg = Some(zone.epsg());
     report.outputs.push("map.las".into());
-    if pcd {
-        io::write_pcd(&out.join("map.pcd"), cloud)?;
+    if let Some(w) = pcd_w {
+        w.finish()?;
         report.outputs.push("map.pcd".into());
     }
     // The sensor path (10 Hz) orients the mesh normals towards where the cameras were.
@@ -313,13 +425,48 @@ pub fn write_map(out: &Path, cloud: &MapCloud, poses: &BoxPoses, report: &mut Ma
     }
     std::fs::write(out.join("map_path.csv"), csv).map_err(|source| io::MapIoError::Io { path: out.join("map_path.csv"), source })?;
     report.outputs.push("map_path.csv".into());
-    let pixel = (report.voxel_m * 2.0).max(0.01);
     for (panel, name) in [(Panel::Rgb, "map_rgb.png"), (Panel::Grvi, "map_grvi.png"), (Panel::Elevation, "map_elevation.png")] {
-        render_top(cloud, panel, &out.join(name), pixel, 2.5)?;
+        renderer.write(panel, &out.join(name))?;
         report.outputs.push(name.into());
     }
     report.outputs.push("map.json".into());
     let json = serde_json::to_string_pretty(report).unwrap_or_default();
     std::fs::write(out.join("map.json"), json).map_err(|source| io::MapIoError::Io { path: out.join("map.json"), source })?;
     Ok(())
+}
+
+/// `sensorbox map`: the grid of `session` (spilling into `out` beyond the budget), then its
+/// files in `out`.
+pub fn make_map(session: &Path, out: &Path, opts: &MapOptions, pcd: bool) -> Result<MapReport, MappingError> {
+    std::fs::create_dir_all(out).map_err(|source| io::MapIoError::Io { path: out.into(), source })?;
+    let opts = MapOptions { spill_dir: Some(out.to_path_buf()), ..opts.clone() };
+    let (grid, poses, mut report) = build_map(session, &opts, pcd)?;
+    write_map(out, &grid, &poses, &mut report, pcd)?;
+    Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_disk_check_projects_the_voxels_to_the_whole_session() {
+        // 1 M voxel records from a tenth of the frames: 10 M projected, 89 or 105 bytes each.
+        let per = (RUN_RECORD_BYTES as u64 + 67) as f64;
+        assert_eq!(disk_shortfall(1 << 40, 1_000_000, 0, 100, 1000, false), None);
+        let (projected, need) = disk_shortfall(100_000_000, 1_000_000, 0, 100, 1000, false).unwrap();
+        assert_eq!(projected, 1e7);
+        assert!((need - 1e7 * per).abs() < 1.0);
+        // What is spilled already is on the disk, not still needed.
+        let (_, need2) = disk_shortfall(100_000_000, 1_000_000, 22_000_000, 100, 1000, false).unwrap();
+        assert!((need - need2 - 22e6).abs() < 1.0);
+        assert!(disk_shortfall(1_000_000_000, 1_000_000, 0, 100, 1000, true).is_some(), "map.pcd adds 16 bytes a voxel");
+        assert_eq!(disk_shortfall(1_100_000_000, 1_000_000, 0, 100, 1000, true), None);
+    }
+
+    #[test]
+    fn the_grid_budget_leaves_the_reserve() {
+        assert_eq!(grid_budget_for(3 << 30), 2 << 30);
+        assert_eq!(grid_budget_for(1 << 20), 16 << 20);
+    }
 }

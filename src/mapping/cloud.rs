@@ -15,10 +15,15 @@ pub struct MapCloud {
 
 /// Ground estimate: per `GROUND_CELL_M` cell the `GROUND_PERCENTILE` of z, then the lowest of
 /// those within `GROUND_WINDOW_CELLS` cells around (under a canopy the cameras may see no
-/// ground in a cell; a neighbour between the rows does).
+/// ground in a cell; a neighbour between the rows does). The percentile is taken from a
+/// histogram of z in `GROUND_BIN_M` bins, so the estimate streams (memory grows with the area
+/// mapped, not with the points) and is within half a bin of the exact order statistic.
 pub const GROUND_CELL_M: f64 = 0.25;
 pub const GROUND_PERCENTILE: f64 = 0.02;
 pub const GROUND_WINDOW_CELLS: i64 = 4;
+pub const GROUND_BIN_M: f64 = 0.01;
+/// Bins a cell's histogram may span (82 m at 1 cm); a point beyond counts in the end bin.
+const GROUND_MAX_BINS: usize = 8192;
 
 pub fn grvi(rgb: [u8; 3]) -> f32 {
     let (r, g) = (rgb[0] as f32, rgb[1] as f32);
@@ -29,7 +34,27 @@ pub fn grvi(rgb: [u8; 3]) -> f32 {
     }
 }
 
+/// One map point as the output stage writes it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MapPoint {
+    pub position: [f32; 3],
+    pub rgb: [u8; 3],
+    pub grvi: f32,
+    pub height: f32,
+}
+
+/// A voxel's centroid rounded to f32 inside its own voxel (as a reader computes
+/// `floor(x / size)`, so no two points share a voxel).
+pub fn voxel_position_f32(v: &Voxel, size: f64) -> [f32; 3] {
+    [0, 1, 2].map(|k| f32_in_voxel(v.position[k], v.index[k], size))
+}
+
 impl MapCloud {
+    /// Point `i` with its fields.
+    pub fn point(&self, i: usize) -> MapPoint {
+        MapPoint { position: self.positions[i], rgb: self.rgb[i], grvi: self.grvi[i], height: self.height[i] }
+    }
+
     pub fn len(&self) -> usize {
         self.positions.len()
     }
@@ -40,7 +65,7 @@ impl MapCloud {
     /// The cloud of a voxel grid of `size` metres. Each centroid is rounded to f32 inside its
     /// own voxel (as a reader computes `floor(x / size)`), so no two points share a voxel.
     pub fn from_voxels(voxels: &[Voxel], size: f64) -> MapCloud {
-        let positions: Vec<[f32; 3]> = voxels.iter().map(|v| [0, 1, 2].map(|k| f32_in_voxel(v.position[k], v.index[k], size))).collect();
+        let positions: Vec<[f32; 3]> = voxels.iter().map(|v| voxel_position_f32(v, size)).collect();
         let rgb: Vec<[u8; 3]> = voxels.iter().map(|v| v.rgb).collect();
         let grvi = rgb.iter().map(|c| grvi(*c)).collect();
         let height = height_above_ground(&positions);
@@ -78,34 +103,112 @@ fn f32_in_voxel(x: f64, index: i64, size: f64) -> f32 {
 
 /// Height of each point above the ground estimate (see [`GROUND_CELL_M`]).
 pub fn height_above_ground(positions: &[[f32; 3]]) -> Vec<f32> {
-    use std::collections::HashMap;
-    let cell = |p: &[f32; 3]| ((p[0] as f64 / GROUND_CELL_M).floor() as i64, (p[1] as f64 / GROUND_CELL_M).floor() as i64);
-    let mut cells: HashMap<(i64, i64), Vec<f32>> = HashMap::new();
+    let mut est = GroundEstimator::default();
     for p in positions {
-        cells.entry(cell(p)).or_default().push(p[2]);
+        est.add(*p);
     }
-    let low: HashMap<(i64, i64), f32> = cells
-        .into_iter()
-        .map(|(k, mut zs)| {
-            let i = ((zs.len() - 1) as f64 * GROUND_PERCENTILE).round() as usize;
-            let (_, z, _) = zs.select_nth_unstable_by(i, f32::total_cmp);
-            (k, *z)
-        })
-        .collect();
-    let w = GROUND_WINDOW_CELLS;
-    let mut ground: HashMap<(i64, i64), f32> = HashMap::with_capacity(low.len());
-    for &(i, j) in low.keys() {
-        let mut g = f32::INFINITY;
-        for di in -w..=w {
-            for dj in -w..=w {
-                if let Some(z) = low.get(&(i + di, j + dj)) {
-                    g = g.min(*z);
-                }
+    let ground = est.finish();
+    positions.iter().map(|p| ground.height(*p)).collect()
+}
+
+fn ground_cell(p: [f32; 3]) -> (i64, i64) {
+    ((p[0] as f64 / GROUND_CELL_M).floor() as i64, (p[1] as f64 / GROUND_CELL_M).floor() as i64)
+}
+
+/// Histogram of z in one ground cell: `counts[i]` points in bin `base + i`.
+#[derive(Debug, Clone)]
+struct ZHistogram {
+    base: i64,
+    counts: Vec<u32>,
+    total: u64,
+}
+
+impl ZHistogram {
+    fn add(&mut self, bin: i64) {
+        if self.counts.is_empty() {
+            self.base = bin;
+        }
+        let mut i = bin - self.base;
+        if i < 0 {
+            let grow = (-i) as usize;
+            let grow = grow.min(GROUND_MAX_BINS.saturating_sub(self.counts.len()));
+            if grow > 0 {
+                self.counts.splice(0..0, std::iter::repeat_n(0, grow));
+                self.base -= grow as i64;
+            }
+            i = (bin - self.base).max(0);
+        } else if i as usize >= self.counts.len() {
+            let want = (i as usize + 1).min(GROUND_MAX_BINS.max(self.counts.len()));
+            self.counts.resize(want, 0);
+            i = i.min(self.counts.len() as i64 - 1);
+        }
+        self.counts[i as usize] = self.counts[i as usize].saturating_add(1);
+        self.total += 1;
+    }
+
+    /// Centre of the bin holding the `GROUND_PERCENTILE` order statistic.
+    fn percentile(&self) -> f32 {
+        let rank = ((self.total - 1) as f64 * GROUND_PERCENTILE).round() as u64;
+        let mut seen = 0u64;
+        for (i, &c) in self.counts.iter().enumerate() {
+            seen += c as u64;
+            if seen > rank {
+                return ((self.base + i as i64) as f64 * GROUND_BIN_M + GROUND_BIN_M / 2.0) as f32;
             }
         }
-        ground.insert((i, j), g);
+        ((self.base + self.counts.len() as i64) as f64 * GROUND_BIN_M) as f32
     }
-    positions.iter().map(|p| p[2] - ground[&cell(p)]).collect()
+}
+
+/// Streams points into per-cell z histograms; [`GroundEstimator::finish`] gives the ground.
+#[derive(Debug, Default)]
+pub struct GroundEstimator {
+    cells: std::collections::HashMap<(i64, i64), ZHistogram>,
+}
+
+impl GroundEstimator {
+    pub fn add(&mut self, p: [f32; 3]) {
+        let bin = (p[2] as f64 / GROUND_BIN_M).floor() as i64;
+        self.cells.entry(ground_cell(p)).or_insert_with(|| ZHistogram { base: bin, counts: Vec::new(), total: 0 }).add(bin);
+    }
+
+    /// Cells holding points.
+    pub fn cells(&self) -> usize {
+        self.cells.len()
+    }
+
+    pub fn finish(self) -> Ground {
+        use std::collections::HashMap;
+        let low: HashMap<(i64, i64), f32> = self.cells.into_iter().map(|(k, h)| (k, h.percentile())).collect();
+        let w = GROUND_WINDOW_CELLS;
+        let mut ground: HashMap<(i64, i64), f32> = HashMap::with_capacity(low.len());
+        for &(i, j) in low.keys() {
+            let mut g = f32::INFINITY;
+            for di in -w..=w {
+                for dj in -w..=w {
+                    if let Some(z) = low.get(&(i + di, j + dj)) {
+                        g = g.min(*z);
+                    }
+                }
+            }
+            ground.insert((i, j), g);
+        }
+        Ground { cells: ground }
+    }
+}
+
+/// The ground height per cell.
+#[derive(Debug, Clone, Default)]
+pub struct Ground {
+    cells: std::collections::HashMap<(i64, i64), f32>,
+}
+
+impl Ground {
+    /// Height of `p` above the ground of its cell (0 for a point in a cell the estimate never
+    /// saw).
+    pub fn height(&self, p: [f32; 3]) -> f32 {
+        self.cells.get(&ground_cell(p)).map_or(0.0, |g| p[2] - g)
+    }
 }
 
 #[cfg(test)]
@@ -146,8 +249,35 @@ mod tests {
         let h = height_above_ground(&pts);
         for (p, h) in pts.iter().zip(&h) {
             let want = p[2] - 0.1 * p[0];
-            // The window takes the lowest cell around: on a slope that is up to a window lower.
-            assert!((h - want).abs() < 0.1 * (GROUND_CELL_M as f32 * (GROUND_WINDOW_CELLS as f32 + 1.0)) + 1e-3, "{p:?} {h} {want}");
+            // The window takes the lowest cell around: on a slope that is up to a window lower;
+            // the histogram adds up to half a bin.
+            assert!((h - want).abs() < 0.1 * (GROUND_CELL_M as f32 * (GROUND_WINDOW_CELLS as f32 + 1.0)) + GROUND_BIN_M as f32 / 2.0 + 1e-3, "{p:?} {h} {want}");
         }
+    }
+
+    #[test]
+    fn histogram_percentile_is_the_order_statistic_within_half_a_bin() {
+        let mut seed = 3u64;
+        for n in [1usize, 2, 7, 50, 1000, 20_000] {
+            let mut h = ZHistogram { base: 0, counts: Vec::new(), total: 0 };
+            let mut zs: Vec<f64> = (0..n)
+                .map(|_| {
+                    seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                    (seed >> 11) as f64 / (1u64 << 53) as f64 * 3.0 - 1.0
+                })
+                .collect();
+            for z in &zs {
+                h.add((z / GROUND_BIN_M).floor() as i64);
+            }
+            zs.sort_by(f64::total_cmp);
+            let exact = zs[((n - 1) as f64 * GROUND_PERCENTILE).round() as usize];
+            assert!((h.percentile() as f64 - exact).abs() <= GROUND_BIN_M / 2.0 + 1e-6, "n {n}: {} vs {exact}", h.percentile());
+        }
+        // A wild outlier is clamped into the end bin instead of growing the histogram.
+        let mut h = ZHistogram { base: 0, counts: Vec::new(), total: 0 };
+        h.add(0);
+        h.add(10_000_000);
+        h.add(-10_000_000);
+        assert!(h.counts.len() <= GROUND_MAX_BINS && h.total == 3);
     }
 }

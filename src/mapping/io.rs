@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use crate::geodesy::EnuFrame;
 
-use super::cloud::MapCloud;
+use super::cloud::{MapCloud, MapPoint};
 use super::utm::UtmZone;
 
 #[derive(Debug, thiserror::Error)]
@@ -30,25 +30,55 @@ fn create(path: &Path) -> Result<BufWriter<std::fs::File>, MapIoError> {
 /// blue, float scalar_GRVI, float scalar_height (CloudCompare turns `scalar_*` into scalar
 /// fields). The origin is in the comments.
 pub fn write_ply(path: &Path, cloud: &MapCloud, origin: &EnuFrame) -> Result<(), MapIoError> {
-    let mut w = create(path)?;
-    let header = format!(
-        "ply\nformat binary_little_endian 1.0\ncomment sensorbox map: x y z in metres, East-North-Up\ncomment enu_origin lat_deg {:.9} lon_deg {:.9} height_m {:.4}\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nproperty float scalar_GRVI\nproperty float scalar_height\nend_header\n",
-        origin.lat_deg, origin.lon_deg, origin.height_m, cloud.len()
-    );
-    let e = io(path);
-    w.write_all(header.as_bytes()).map_err(&e)?;
-    let mut rec = [0u8; 23];
+    let mut w = PlyWriter::create(path, cloud.len() as u64, origin)?;
     for i in 0..cloud.len() {
-        let p = cloud.positions[i];
-        for k in 0..3 {
-            rec[4 * k..4 * k + 4].copy_from_slice(&p[k].to_le_bytes());
-        }
-        rec[12..15].copy_from_slice(&cloud.rgb[i]);
-        rec[15..19].copy_from_slice(&cloud.grvi[i].to_le_bytes());
-        rec[19..23].copy_from_slice(&cloud.height[i].to_le_bytes());
-        w.write_all(&rec).map_err(&e)?;
+        w.push(&cloud.point(i))?;
     }
-    w.flush().map_err(&e)
+    w.finish()
+}
+
+/// [`write_ply`] one point at a time: the count goes in the header, so it is given first.
+pub struct PlyWriter {
+    w: BufWriter<std::fs::File>,
+    path: PathBuf,
+    expected: u64,
+    written: u64,
+}
+
+impl PlyWriter {
+    pub fn create(path: &Path, points: u64, origin: &EnuFrame) -> Result<PlyWriter, MapIoError> {
+        let mut w = create(path)?;
+        let header = format!(
+            "ply\nformat binary_little_endian 1.0\ncomment sensorbox map: x y z in metres, East-North-Up\ncomment enu_origin lat_deg {:.9} lon_deg {:.9} height_m {:.4}\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nproperty float scalar_GRVI\nproperty float scalar_height\nend_header\n",
+            origin.lat_deg, origin.lon_deg, origin.height_m, points
+        );
+        w.write_all(header.as_bytes()).map_err(io(path))?;
+        Ok(PlyWriter { w, path: path.into(), expected: points, written: 0 })
+    }
+
+    pub fn push(&mut self, p: &MapPoint) -> Result<(), MapIoError> {
+        let mut rec = [0u8; 23];
+        for k in 0..3 {
+            rec[4 * k..4 * k + 4].copy_from_slice(&p.position[k].to_le_bytes());
+        }
+        rec[12..15].copy_from_slice(&p.rgb);
+        rec[15..19].copy_from_slice(&p.grvi.to_le_bytes());
+        rec[19..23].copy_from_slice(&p.height.to_le_bytes());
+        self.written += 1;
+        self.w.write_all(&rec).map_err(io(&self.path))
+    }
+
+    pub fn finish(self) -> Result<(), MapIoError> {
+        finish_points(self.w, &self.path, self.expected, self.written)
+    }
+}
+
+/// Flushes and syncs a point file whose header promised `expected` points.
+fn finish_points(w: BufWriter<std::fs::File>, path: &Path, expected: u64, written: u64) -> Result<(), MapIoError> {
+    if written != expected {
+        return Err(MapIoError::Io { path: path.into(), source: std::io::Error::other(format!("{written} points written where the header says {expected}")) });
+    }
+    w.into_inner().map_err(|e| MapIoError::Io { path: path.into(), source: e.into_error() })?.sync_all().map_err(io(path))
 }
 
 /// A point cloud read from a PLY file: positions, colours when present, the ENU origin when
@@ -192,120 +222,162 @@ pub fn parse_ply(bytes: &[u8]) -> Result<PlyCloud, String> {
 /// the origin, heights ellipsoidal, 1 mm scale; the CRS is an OGC WKT VLR (global encoding
 /// bit 4), as LAS 1.4 requires for formats 6-10.
 pub fn write_las(path: &Path, cloud: &MapCloud, origin: &EnuFrame) -> Result<UtmZone, MapIoError> {
-    let zone = UtmZone::of(origin.lat_deg, origin.lon_deg);
-    let (oe, on) = zone.project(origin.lat_deg, origin.lon_deg);
-    let geo: Vec<[f64; 3]> = {
+    let mut w = LasWriter::create(path, cloud.len() as u64, origin)?;
+    let points: Vec<MapPoint> = (0..cloud.len()).map(|i| cloud.point(i)).collect();
+    w.push_chunk(&points)?;
+    w.finish()
+}
+
+/// Byte offset of the bounds (max x, min x, max y, min y, max z, min z) in a LAS 1.4 header.
+const LAS_BOUNDS_AT: u64 = 179;
+const LAS_SCALE: f64 = 0.001;
+
+/// [`write_las`] in chunks: the count goes in the header first; the bounds, known only at the
+/// end, are written into the header by [`LasWriter::finish`].
+pub struct LasWriter {
+    w: BufWriter<std::fs::File>,
+    path: PathBuf,
+    origin: EnuFrame,
+    zone: UtmZone,
+    offset: [f64; 3],
+    lo: [f64; 3],
+    hi: [f64; 3],
+    expected: u64,
+    written: u64,
+}
+
+impl LasWriter {
+    pub fn create(path: &Path, points: u64, origin: &EnuFrame) -> Result<LasWriter, MapIoError> {
+        let zone = UtmZone::of(origin.lat_deg, origin.lon_deg);
+        let (oe, on) = zone.project(origin.lat_deg, origin.lon_deg);
+        let offset = [(oe / 1000.0).round() * 1000.0, (on / 1000.0).round() * 1000.0, origin.height_m.round()];
+        let wkt = {
+            let mut b = zone.wkt().into_bytes();
+            b.push(0);
+            b
+        };
+        let mut extra = Vec::new();
+        for (name, desc) in [("GRVI", "(G-R)/(G+R) of the mean colour"), ("height_above_ground", "metres above the ground estimate")] {
+            let mut d = [0u8; 192];
+            d[2] = 9; // float
+            d[4..4 + name.len()].copy_from_slice(name.as_bytes());
+            d[160..160 + desc.len()].copy_from_slice(desc.as_bytes());
+            extra.extend_from_slice(&d);
+        }
+        let vlrs: [(&str, u16, &str, &[u8]); 2] = [("LASF_Projection", 2112, "OGC WKT coordinate system", &wkt), ("LASF_Spec", 4, "Extra bytes", &extra)];
+        let vlr_bytes: usize = vlrs.iter().map(|v| 54 + v.3.len()).sum();
+        let header_size = 375u16;
+        let record_len = 36u16 + 8;
+        let mut h = Vec::with_capacity(375);
+        h.extend_from_slice(b"LASF");
+        h.extend_from_slice(&0u16.to_le_bytes()); // file source id
+        h.extend_from_slice(&16u16.to_le_bytes()); // global encoding: WKT
+        h.extend_from_slice(&[0u8; 16]); // project GUID
+        h.extend_from_slice(&[1, 4]);
+        h.extend_from_slice(&fixed::<32>("sensorbox"));
+        h.extend_from_slice(&fixed::<32>(&format!("sensorbox map {}", env!("CARGO_PKG_VERSION"))));
+        let (doy, year) = today();
+        h.extend_from_slice(&doy.to_le_bytes());
+        h.extend_from_slice(&year.to_le_bytes());
+        h.extend_from_slice(&header_size.to_le_bytes());
+        h.extend_from_slice(&((header_size as usize + vlr_bytes) as u32).to_le_bytes());
+        h.extend_from_slice(&(vlrs.len() as u32).to_le_bytes());
+        h.push(7);
+        h.extend_from_slice(&record_len.to_le_bytes());
+        h.extend_from_slice(&0u32.to_le_bytes()); // legacy count: 0 for formats 6-10
+        h.extend_from_slice(&[0u8; 20]);
+        for _ in 0..3 {
+            h.extend_from_slice(&LAS_SCALE.to_le_bytes());
+        }
+        for o in offset {
+            h.extend_from_slice(&o.to_le_bytes());
+        }
+        debug_assert_eq!(h.len() as u64, LAS_BOUNDS_AT);
+        // Bounds: the offset until finish() writes the real ones (an empty file keeps them).
+        for o in offset {
+            h.extend_from_slice(&o.to_le_bytes());
+            h.extend_from_slice(&o.to_le_bytes());
+        }
+        h.extend_from_slice(&0u64.to_le_bytes()); // waveform
+        h.extend_from_slice(&0u64.to_le_bytes()); // first EVLR
+        h.extend_from_slice(&0u32.to_le_bytes()); // EVLR count
+        h.extend_from_slice(&points.to_le_bytes());
+        let mut by_return = [0u64; 15];
+        by_return[0] = points;
+        for c in by_return {
+            h.extend_from_slice(&c.to_le_bytes());
+        }
+        debug_assert_eq!(h.len(), header_size as usize);
+        let mut w = create(path)?;
+        let e = io(path);
+        w.write_all(&h).map_err(&e)?;
+        for (user, id, desc, data) in vlrs {
+            w.write_all(&0u16.to_le_bytes()).map_err(&e)?;
+            w.write_all(&fixed::<16>(user)).map_err(&e)?;
+            w.write_all(&id.to_le_bytes()).map_err(&e)?;
+            w.write_all(&(data.len() as u16).to_le_bytes()).map_err(&e)?;
+            w.write_all(&fixed::<32>(desc)).map_err(&e)?;
+            w.write_all(data).map_err(&e)?;
+        }
+        Ok(LasWriter { w, path: path.into(), origin: *origin, zone, offset, lo: [f64::INFINITY; 3], hi: [f64::NEG_INFINITY; 3], expected: points, written: 0 })
+    }
+
+    /// Projects a chunk to UTM (over all cores) and writes it.
+    pub fn push_chunk(&mut self, points: &[MapPoint]) -> Result<(), MapIoError> {
         use rayon::prelude::*;
-        cloud
-            .positions
+        let (origin, zone) = (&self.origin, &self.zone);
+        let geo: Vec<[f64; 3]> = points
             .par_iter()
             .map(|p| {
-                let (lat, lon, h) = origin.to_geodetic(crate::geom::Vec3::new(p[0] as f64, p[1] as f64, p[2] as f64));
+                let (lat, lon, h) = origin.to_geodetic(crate::geom::Vec3::new(p.position[0] as f64, p.position[1] as f64, p.position[2] as f64));
                 let (e, n) = zone.project(lat, lon);
                 [e, n, h]
             })
-            .collect()
-    };
-    let scale = 0.001f64;
-    let offset = [(oe / 1000.0).round() * 1000.0, (on / 1000.0).round() * 1000.0, origin.height_m.round()];
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for g in &geo {
-        for k in 0..3 {
-            lo[k] = lo[k].min(g[k]);
-            hi[k] = hi[k].max(g[k]);
+            .collect();
+        let e = io(&self.path);
+        let mut rec = [0u8; 44];
+        for (p, g) in points.iter().zip(&geo) {
+            for k in 0..3 {
+                self.lo[k] = self.lo[k].min(g[k]);
+                self.hi[k] = self.hi[k].max(g[k]);
+                let q = ((g[k] - self.offset[k]) / LAS_SCALE).round() as i32;
+                rec[4 * k..4 * k + 4].copy_from_slice(&q.to_le_bytes());
+            }
+            // intensity 0; return 1 of 1; no flags; class 0 (never classified); user 0; angle 0;
+            // point source 0; GPS time 0.
+            rec[12..30].fill(0);
+            rec[14] = 0x11;
+            for k in 0..3 {
+                rec[30 + 2 * k..32 + 2 * k].copy_from_slice(&(p.rgb[k] as u16 * 257).to_le_bytes());
+            }
+            rec[36..40].copy_from_slice(&p.grvi.to_le_bytes());
+            rec[40..44].copy_from_slice(&p.height.to_le_bytes());
+            self.w.write_all(&rec).map_err(&e)?;
         }
+        self.written += points.len() as u64;
+        Ok(())
     }
-    if geo.is_empty() {
-        lo = offset;
-        hi = offset;
-    }
-    let wkt = {
-        let mut b = zone.wkt().into_bytes();
-        b.push(0);
-        b
-    };
-    let mut extra = Vec::new();
-    for (name, desc) in [("GRVI", "(G-R)/(G+R) of the mean colour"), ("height_above_ground", "metres above the ground estimate")] {
-        let mut d = [0u8; 192];
-        d[2] = 9; // float
-        d[4..4 + name.len()].copy_from_slice(name.as_bytes());
-        d[160..160 + desc.len()].copy_from_slice(desc.as_bytes());
-        extra.extend_from_slice(&d);
-    }
-    let vlrs: [(&str, u16, &str, &[u8]); 2] = [("LASF_Projection", 2112, "OGC WKT coordinate system", &wkt), ("LASF_Spec", 4, "Extra bytes", &extra)];
-    let vlr_bytes: usize = vlrs.iter().map(|v| 54 + v.3.len()).sum();
-    let header_size = 375u16;
-    let record_len = 36u16 + 8;
-    let mut h = Vec::with_capacity(375);
-    h.extend_from_slice(b"LASF");
-    h.extend_from_slice(&0u16.to_le_bytes()); // file source id
-    h.extend_from_slice(&16u16.to_le_bytes()); // global encoding: WKT
-    h.extend_from_slice(&[0u8; 16]); // project GUID
-    h.extend_from_slice(&[1, 4]);
-    h.extend_from_slice(&fixed::<32>("sensorbox"));
-    h.extend_from_slice(&fixed::<32>(&format!("sensorbox map {}", env!("CARGO_PKG_VERSION"))));
-    let (doy, year) = today();
-    h.extend_from_slice(&doy.to_le_bytes());
-    h.extend_from_slice(&year.to_le_bytes());
-    h.extend_from_slice(&header_size.to_le_bytes());
-    h.extend_from_slice(&((header_size as usize + vlr_bytes) as u32).to_le_bytes());
-    h.extend_from_slice(&(vlrs.len() as u32).to_le_bytes());
-    h.push(7);
-    h.extend_from_slice(&record_len.to_le_bytes());
-    h.extend_from_slice(&0u32.to_le_bytes()); // legacy count: 0 for formats 6-10
-    h.extend_from_slice(&[0u8; 20]);
-    for _ in 0..3 {
-        h.extend_from_slice(&scale.to_le_bytes());
-    }
-    for o in offset {
-        h.extend_from_slice(&o.to_le_bytes());
-    }
-    for k in 0..3 {
-        h.extend_from_slice(&hi[k].to_le_bytes());
-        h.extend_from_slice(&lo[k].to_le_bytes());
-    }
-    h.extend_from_slice(&0u64.to_le_bytes()); // waveform
-    h.extend_from_slice(&0u64.to_le_bytes()); // first EVLR
-    h.extend_from_slice(&0u32.to_le_bytes()); // EVLR count
-    h.extend_from_slice(&(geo.len() as u64).to_le_bytes());
-    let mut by_return = [0u64; 15];
-    by_return[0] = geo.len() as u64;
-    for c in by_return {
-        h.extend_from_slice(&c.to_le_bytes());
-    }
-    debug_assert_eq!(h.len(), header_size as usize);
-    let mut w = create(path)?;
-    let e = io(path);
-    w.write_all(&h).map_err(&e)?;
-    for (user, id, desc, data) in vlrs {
-        w.write_all(&0u16.to_le_bytes()).map_err(&e)?;
-        w.write_all(&fixed::<16>(user)).map_err(&e)?;
-        w.write_all(&id.to_le_bytes()).map_err(&e)?;
-        w.write_all(&(data.len() as u16).to_le_bytes()).map_err(&e)?;
-        w.write_all(&fixed::<32>(desc)).map_err(&e)?;
-        w.write_all(data).map_err(&e)?;
-    }
-    let mut rec = [0u8; 44];
-    for (i, g) in geo.iter().enumerate() {
-        for k in 0..3 {
-            let q = ((g[k] - offset[k]) / scale).round() as i32;
-            rec[4 * k..4 * k + 4].copy_from_slice(&q.to_le_bytes());
+
+    /// Writes the bounds into the header, flushes and syncs; the UTM zone used.
+    pub fn finish(mut self) -> Result<UtmZone, MapIoError> {
+        use std::io::{Seek, SeekFrom};
+        let e = io(&self.path);
+        self.w.flush().map_err(&e)?;
+        if self.written > 0 {
+            let mut b = Vec::with_capacity(48);
+            for k in 0..3 {
+                b.extend_from_slice(&self.hi[k].to_le_bytes());
+                b.extend_from_slice(&self.lo[k].to_le_bytes());
+            }
+            let f = self.w.get_mut();
+            f.seek(SeekFrom::Start(LAS_BOUNDS_AT)).map_err(&e)?;
+            f.write_all(&b).map_err(&e)?;
+            f.seek(SeekFrom::End(0)).map_err(&e)?;
         }
-        // intensity 0; return 1 of 1; no flags; class 0 (never classified); user 0; angle 0;
-        // point source 0; GPS time 0.
-        rec[12..30].fill(0);
-        rec[14] = 0x11;
-        let c = cloud.rgb[i];
-        for k in 0..3 {
-            rec[30 + 2 * k..32 + 2 * k].copy_from_slice(&(c[k] as u16 * 257).to_le_bytes());
-        }
-        rec[36..40].copy_from_slice(&cloud.grvi[i].to_le_bytes());
-        rec[40..44].copy_from_slice(&cloud.height[i].to_le_bytes());
-        w.write_all(&rec).map_err(&e)?;
+        let zone = self.zone;
+        finish_points(self.w, &self.path, self.expected, self.written)?;
+        Ok(zone)
     }
-    w.flush().map_err(&e)?;
-    Ok(zone)
 }
 
 fn fixed<const N: usize>(s: &str) -> [u8; N] {
@@ -335,20 +407,44 @@ fn today() -> (u16, u16) {
 
 /// PCD v0.7, binary: x y z (float, ENU) and rgb packed into a float as PCL's PointXYZRGB.
 pub fn write_pcd(path: &Path, cloud: &MapCloud) -> Result<(), MapIoError> {
-    let mut w = create(path)?;
-    let e = io(path);
-    let n = cloud.len();
-    write!(w, "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z rgb\nSIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA binary\n").map_err(&e)?;
-    for i in 0..n {
-        let p = cloud.positions[i];
-        for v in p {
-            w.write_all(&v.to_le_bytes()).map_err(&e)?;
-        }
-        let c = cloud.rgb[i];
-        let packed = ((c[0] as u32) << 16) | ((c[1] as u32) << 8) | c[2] as u32;
-        w.write_all(&packed.to_le_bytes()).map_err(&e)?;
+    let mut w = PcdWriter::create(path, cloud.len() as u64)?;
+    for i in 0..cloud.len() {
+        w.push(&cloud.point(i))?;
     }
-    w.flush().map_err(&e)
+    w.finish()
+}
+
+/// [`write_pcd`] one point at a time.
+pub struct PcdWriter {
+    w: BufWriter<std::fs::File>,
+    path: PathBuf,
+    expected: u64,
+    written: u64,
+}
+
+impl PcdWriter {
+    pub fn create(path: &Path, points: u64) -> Result<PcdWriter, MapIoError> {
+        let mut w = create(path)?;
+        let n = points;
+        write!(w, "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z rgb\nSIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA binary\n").map_err(io(path))?;
+        Ok(PcdWriter { w, path: path.into(), expected: points, written: 0 })
+    }
+
+    pub fn push(&mut self, p: &MapPoint) -> Result<(), MapIoError> {
+        let mut rec = [0u8; 16];
+        for k in 0..3 {
+            rec[4 * k..4 * k + 4].copy_from_slice(&p.position[k].to_le_bytes());
+        }
+        let c = p.rgb;
+        let packed = ((c[0] as u32) << 16) | ((c[1] as u32) << 8) | c[2] as u32;
+        rec[12..16].copy_from_slice(&packed.to_le_bytes());
+        self.written += 1;
+        self.w.write_all(&rec).map_err(io(&self.path))
+    }
+
+    pub fn finish(self) -> Result<(), MapIoError> {
+        finish_points(self.w, &self.path, self.expected, self.written)
+    }
 }
 
 #[cfg(test)]
@@ -421,6 +517,11 @@ mod tests {
         assert_eq!(u16::from_le_bytes([b[105], b[106]]), 44);
         assert_eq!(u64::from_le_bytes(b[247..255].try_into().unwrap()), 2);
         assert_eq!(b.len(), data_at + 2 * 44);
+        // Bounds (max, min per axis) cover the points: UTM easting/northing and the height.
+        let f = |i: usize| f64::from_le_bytes(b[179 + 8 * i..187 + 8 * i].try_into().unwrap());
+        let (max_x, min_x, max_z, min_z) = (f(0), f(1), f(4), f(5));
+        assert!(max_x - min_x > 2.0 && max_x - min_x < 3.0, "{min_x}..{max_x}");
+        assert!((max_z - 83.0).abs() < 0.01 && (min_z - 80.0).abs() < 0.01, "{min_z}..{max_z}");
         let (doy, year) = today();
         assert!((1..=366).contains(&doy) && year >= 2024);
     }

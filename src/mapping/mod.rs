@@ -36,8 +36,8 @@ pub enum MappingError {
     NoPoints { session: PathBuf, frames: u64, detail: String },
     #[error("--range {min}..{max}: need 0 <= MIN < MAX, finite")]
     Range { min: f64, max: f64 },
-    #[error("--voxel {voxel_m} m: about {estimated_voxels:.3e} voxels ({need_mb:.0} MB) expected, over the memory budget of {budget_mb} MB; use a larger voxel")]
-    TooFine { voxel_m: f64, estimated_voxels: f64, need_mb: f64, budget_mb: u64 },
+    #[error("--voxel {voxel_m} m: the map needs about {need_gb:.1} GB more on {dir} ({voxels:.3e} voxels, {basis}) and {free_gb:.1} GB are free; use a larger --voxel, fewer frames (--every) or free space", dir = .dir.display())]
+    DiskTooSmall { dir: PathBuf, voxel_m: f64, voxels: f64, need_gb: f64, free_gb: f64, basis: String },
     #[error("mesh: {0}")]
     Mesh(String),
     #[error(transparent)]

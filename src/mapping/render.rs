@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use super::cloud::MapCloud;
+use super::cloud::{MapCloud, MapPoint};
 use super::io::MapIoError;
 
 /// Longest image side, pixels.
@@ -39,38 +39,76 @@ pub fn jet(t: f32) -> [u8; 3] {
 /// elevation colours span `[0, max_height_m]`.
 pub fn render_top(cloud: &MapCloud, panel: Panel, path: &Path, pixel_m: f64, max_height_m: f32) -> Result<(u32, u32, f64), MapIoError> {
     let (lo, hi) = cloud.bounds();
-    let extent = ((hi[0] - lo[0]).max(hi[1] - lo[1]) as f64).max(pixel_m);
-    let px = pixel_m.max(extent / MAX_SIDE_PX as f64);
-    let w = (((hi[0] - lo[0]) as f64 / px).floor() as u32 + 1).min(MAX_SIDE_PX);
-    let h = (((hi[1] - lo[1]) as f64 / px).floor() as u32 + 1).min(MAX_SIDE_PX);
-    let mut top = vec![f32::NEG_INFINITY; (w * h) as usize];
-    let mut rgb = vec![255u8; (w * h * 3) as usize];
+    let mut r = TopRenderer::new(lo, hi, pixel_m, max_height_m);
     for i in 0..cloud.len() {
-        let p = cloud.positions[i];
-        let u = (((p[0] - lo[0]) as f64 / px) as u32).min(w - 1);
-        // North up: row 0 is the largest y.
-        let v = h - 1 - (((p[1] - lo[1]) as f64 / px) as u32).min(h - 1);
-        let k = (v * w + u) as usize;
-        if p[2] <= top[k] {
-            continue;
-        }
-        top[k] = p[2];
-        let c = match panel {
-            Panel::Rgb => cloud.rgb[i],
-            Panel::Grvi => grvi_colour(cloud.grvi[i]),
-            Panel::Elevation => jet(cloud.height[i] / max_height_m),
-        };
-        rgb[3 * k..3 * k + 3].copy_from_slice(&c);
+        r.add(&cloud.point(i));
     }
-    let file = std::fs::File::create(path).map_err(|source| MapIoError::Io { path: path.into(), source })?;
-    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), w, h);
-    enc.set_color(png::ColorType::Rgb);
-    enc.set_depth(png::BitDepth::Eight);
-    let to_io = |e: png::EncodingError| MapIoError::Io { path: path.into(), source: std::io::Error::other(e) };
-    let mut writer = enc.write_header().map_err(to_io)?;
-    writer.write_image_data(&rgb).map_err(to_io)?;
-    writer.finish().map_err(to_io)?;
-    Ok((w, h, px))
+    r.write(panel, path)?;
+    Ok((r.w, r.h, r.px))
+}
+
+/// The three top views at once, one point at a time (the map streams past it): per pixel the
+/// highest point's z and the three panels' colours. Memory is the raster, at most
+/// `MAX_SIDE_PX`^2 pixels of 13 bytes.
+pub struct TopRenderer {
+    lo: [f32; 2],
+    px: f64,
+    w: u32,
+    h: u32,
+    max_height_m: f32,
+    top: Vec<f32>,
+    rgb: [Vec<u8>; 3],
+}
+
+impl TopRenderer {
+    /// A raster over the bounds (min, max) at `pixel_m`, coarser when the longest side would
+    /// exceed `MAX_SIDE_PX`.
+    pub fn new(lo: [f32; 3], hi: [f32; 3], pixel_m: f64, max_height_m: f32) -> TopRenderer {
+        let extent = ((hi[0] - lo[0]).max(hi[1] - lo[1]) as f64).max(pixel_m);
+        let px = pixel_m.max(extent / MAX_SIDE_PX as f64);
+        let w = (((hi[0] - lo[0]) as f64 / px).floor() as u32 + 1).min(MAX_SIDE_PX);
+        let h = (((hi[1] - lo[1]) as f64 / px).floor() as u32 + 1).min(MAX_SIDE_PX);
+        let n = (w * h) as usize;
+        TopRenderer { lo: [lo[0], lo[1]], px, w, h, max_height_m, top: vec![f32::NEG_INFINITY; n], rgb: [vec![255u8; 3 * n], vec![255u8; 3 * n], vec![255u8; 3 * n]] }
+    }
+
+    /// (width, height, metres per pixel).
+    pub fn size(&self) -> (u32, u32, f64) {
+        (self.w, self.h, self.px)
+    }
+
+    pub fn add(&mut self, p: &MapPoint) {
+        let [x, y, z] = p.position;
+        let u = ((((x - self.lo[0]) as f64 / self.px).max(0.0)) as u32).min(self.w - 1);
+        // North up: row 0 is the largest y.
+        let v = self.h - 1 - ((((y - self.lo[1]) as f64 / self.px).max(0.0)) as u32).min(self.h - 1);
+        let k = (v * self.w + u) as usize;
+        if z <= self.top[k] {
+            return;
+        }
+        self.top[k] = z;
+        let colours = [p.rgb, grvi_colour(p.grvi), jet(p.height / self.max_height_m)];
+        for (raster, c) in self.rgb.iter_mut().zip(colours) {
+            raster[3 * k..3 * k + 3].copy_from_slice(&c);
+        }
+    }
+
+    pub fn write(&self, panel: Panel, path: &Path) -> Result<(), MapIoError> {
+        let raster = &self.rgb[match panel {
+            Panel::Rgb => 0,
+            Panel::Grvi => 1,
+            Panel::Elevation => 2,
+        }];
+        let file = std::fs::File::create(path).map_err(|source| MapIoError::Io { path: path.into(), source })?;
+        let mut enc = png::Encoder::new(std::io::BufWriter::new(file), self.w, self.h);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        let to_io = |e: png::EncodingError| MapIoError::Io { path: path.into(), source: std::io::Error::other(e) };
+        let mut writer = enc.write_header().map_err(to_io)?;
+        writer.write_image_data(raster).map_err(to_io)?;
+        writer.finish().map_err(to_io)?;
+        Ok(())
+    }
 }
 
 #[cfg(test)]

@@ -1,5 +1,6 @@
 //! Streaming voxel grid: centroid and mean colour per occupied voxel, for clouds far larger
-//! than memory (a session's raw points are never held together).
+//! than memory (a session's raw points are never held together, nor, beyond a budget, its
+//! voxels).
 //!
 //! Points are buffered as (voxel key, offset in the voxel, colour) items; a full buffer is
 //! radix-sorted by key, reduced to one record per voxel, and merged into sorted per-tile
@@ -7,8 +8,18 @@
 //! (§3.3) measured a sort-based grid 2-3x faster than a hash map on sparse clouds, and merging
 //! tile by tile never needs a second copy of the whole grid. A record is 20 bytes (running
 //! means, quantised), so memory is about 20 bytes per occupied voxel plus the buffer.
+//!
+//! Beyond its memory budget a grid given a spill folder ([`VoxelGrid::spill_to`]) writes all
+//! its tiles, in key order, as one sorted run file and starts again empty (an external
+//! sort-and-reduce: depth noise makes ~1 M voxels per metre of new path at 1 cm, so a long
+//! drive needs tens of GB of voxels). The finished grid is then a k-way merge of the runs that
+//! combines the partial means of a voxel seen in several runs (the box came back); it can be
+//! read as many times as the output stage needs, in the same key order as an in-memory grid.
 
-use std::collections::HashMap;
+use std::cmp::Reverse;
+use std::collections::{BinaryHeap, HashMap};
+use std::io::{BufReader, BufWriter, Read, Write};
+use std::path::{Path, PathBuf};
 
 /// Voxels per tile side, as a power of two.
 const TILE_BITS: u32 = 8;
@@ -22,14 +33,18 @@ const OFFSET_STEPS: f32 = 65535.0;
 /// Bytes one voxel costs once merged.
 pub const BYTES_PER_VOXEL: usize = std::mem::size_of::<VoxelRecord>();
 
-#[derive(Debug, thiserror::Error, PartialEq)]
+#[derive(Debug, thiserror::Error)]
 pub enum VoxelError {
     #[error("voxel size {0} m: must be positive and finite")]
     BadSize(f64),
-    #[error("point ({x:.1}, {y:.1}, {z:.1}) m is beyond the grid's extent (+-{limit:.0} m from the origin at voxel size {size} m)")]
+    #[error("point ({x:.1}, {y:.1}, {z:.1}) m is beyond the grid's extent (+-{limit:.0} m from the origin at voxel size {size} m); use a larger --voxel")]
     OutOfExtent { x: f64, y: f64, z: f64, limit: f64, size: f64 },
     #[error("the voxel grid would need more than its memory budget of {budget_mb} MB ({voxels} voxels so far at {size} m); use a larger --voxel")]
     Memory { budget_mb: u64, voxels: usize, size: f64 },
+    #[error("{path}: {source} (the voxel grid spills its voxels here beyond its memory budget; free disk space there or use a larger --voxel)", path = .path.display())]
+    Spill { path: PathBuf, source: std::io::Error },
+    #[error("{path}: spilled voxel run is damaged: {reason}", path = .path.display())]
+    Run { path: PathBuf, reason: String },
 }
 
 /// A buffered point: packed key, offset inside the voxel (0..1 of a voxel), colour.
@@ -72,10 +87,36 @@ pub struct VoxelGrid {
     pending: Vec<Item>,
     scratch: Vec<Item>,
     batch: usize,
+    /// Voxels in the in-memory tiles.
     voxels: usize,
     points: u64,
     budget_bytes: usize,
+    spill: Option<Spill>,
 }
+
+/// Run files of a grid over budget, in a folder of their own removed with it.
+#[derive(Debug)]
+struct Spill {
+    dir: PathBuf,
+    runs: Vec<PathBuf>,
+    serial: u64,
+    /// Records written to the runs that exist now (a voxel seen in k runs counts k times).
+    records: u64,
+    max_runs: usize,
+}
+
+impl Drop for Spill {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+/// Runs merged at once before they are consolidated into one (bounds open files and the
+/// merge's read buffers: 32 x 256 KiB).
+pub const MAX_RUNS: usize = 32;
+/// Bytes of one spilled record: key, count, offset, colour.
+pub const RUN_RECORD_BYTES: usize = 22;
+const RUN_READ_BUFFER: usize = 256 << 10;
 
 impl VoxelGrid {
     /// A grid of `size` metres with a buffer of `batch` points and a memory budget for the
@@ -95,7 +136,38 @@ impl VoxelGrid {
             voxels: 0,
             points: 0,
             budget_bytes,
+            spill: None,
         })
+    }
+
+    /// Lets the grid spill to a new folder inside `parent` (created now, removed when the grid
+    /// or its finished form is dropped) instead of failing at its memory budget.
+    pub fn spill_to(mut self, parent: &Path) -> Result<VoxelGrid, VoxelError> {
+        self.spill = Some(Spill::create(parent, MAX_RUNS)?);
+        Ok(self)
+    }
+
+    /// As [`VoxelGrid::spill_to`] with at most `max_runs` runs before they are consolidated
+    /// (tests exercise the consolidation with small numbers).
+    pub fn spill_to_with_max_runs(mut self, parent: &Path, max_runs: usize) -> Result<VoxelGrid, VoxelError> {
+        self.spill = Some(Spill::create(parent, max_runs.max(2))?);
+        Ok(self)
+    }
+
+    /// Voxel records held now, in memory and spilled (a voxel in several runs counts in
+    /// each): an upper bound of the occupied voxels so far.
+    pub fn records(&self) -> u64 {
+        self.voxels as u64 + self.spill.as_ref().map_or(0, |s| s.records)
+    }
+
+    /// Bytes of spilled runs on disk now.
+    pub fn spilled_bytes(&self) -> u64 {
+        self.spill.as_ref().map_or(0, |s| s.records * RUN_RECORD_BYTES as u64)
+    }
+
+    /// Run files written so far (0: the grid is all in memory).
+    pub fn runs(&self) -> usize {
+        self.spill.as_ref().map_or(0, |s| s.runs.len())
     }
 
     pub fn voxel_size(&self) -> f64 {
@@ -189,41 +261,293 @@ impl VoxelGrid {
         self.pending = items;
         self.pending.clear();
         if self.voxels * BYTES_PER_VOXEL > self.budget_bytes {
-            return Err(VoxelError::Memory { budget_mb: (self.budget_bytes >> 20) as u64, voxels: self.voxels, size: self.size });
+            if self.spill.is_none() {
+                return Err(VoxelError::Memory { budget_mb: (self.budget_bytes >> 20) as u64, voxels: self.voxels, size: self.size });
+            }
+            self.spill_tiles()?;
         }
         Ok(())
     }
 
-    /// Occupied voxels (after a flush).
+    /// Writes every in-memory tile, in key order, as one run and empties the tiles.
+    fn spill_tiles(&mut self) -> Result<(), VoxelError> {
+        let Some(spill) = self.spill.as_mut() else { return Ok(()) };
+        let mut tiles: Vec<(u64, Vec<VoxelRecord>)> = std::mem::take(&mut self.tiles).into_iter().collect();
+        tiles.sort_unstable_by_key(|t| t.0);
+        let records = spill.write_run(tiles.iter().flat_map(|(tile, recs)| recs.iter().map(move |r| ((tile << 24) | r.local as u64, *r))))?;
+        tracing::debug!(run = spill.runs.len(), records, "voxel grid spilled a run");
+        self.voxels = 0;
+        if spill.runs.len() >= spill.max_runs {
+            spill.consolidate()?;
+        }
+        Ok(())
+    }
+
+    /// Occupied voxels in memory (after a flush; a grid that spilled holds more on disk, see
+    /// [`VoxelGrid::records`]).
     pub fn len(&mut self) -> usize {
         self.voxels
     }
 
     pub fn is_empty(&self) -> bool {
-        self.voxels == 0 && self.pending.is_empty()
+        self.records() == 0 && self.pending.is_empty()
+    }
+
+    /// The finished grid: every occupied voxel in key order, readable as often as needed. A
+    /// grid that has spilled writes its last tiles as a run too, so the memory is free for the
+    /// stages after it; one that never reached its budget stays in memory.
+    pub fn finish_stream(mut self) -> Result<FinishedGrid, VoxelError> {
+        self.flush()?;
+        let size = self.size;
+        if self.spill.as_ref().is_some_and(|s| !s.runs.is_empty()) {
+            if !self.tiles.is_empty() {
+                self.spill_tiles()?;
+            }
+            let spill = self.spill.take().expect("checked above");
+            return Ok(FinishedGrid { size, source: Finished::Spilled(spill) });
+        }
+        // Never over budget: the grid stays in memory (and its empty spill folder goes).
+        self.spill = None;
+        let mut tiles: Vec<(u64, Vec<VoxelRecord>)> = self.tiles.drain().collect();
+        tiles.sort_unstable_by_key(|t| t.0);
+        Ok(FinishedGrid { size, source: Finished::Memory { tiles, voxels: self.voxels } })
     }
 
     /// Every occupied voxel, in key order (tiles sorted), consuming the grid.
-    pub fn finish(mut self) -> Result<Vec<Voxel>, VoxelError> {
-        self.flush()?;
-        let mut tiles: Vec<(u64, Vec<VoxelRecord>)> = self.tiles.drain().collect();
-        tiles.sort_unstable_by_key(|t| t.0);
-        let mut out = Vec::with_capacity(self.voxels);
-        for (tile, recs) in tiles {
-            for r in recs {
-                let (ix, iy, iz) = unpack_key((tile << 24) | r.local as u64);
-                // Decoded strictly inside the voxel (a centroid on its face would belong to
-                // the neighbour when read back).
-                let o = r.off.map(|q| (q as f64 + 0.5) / (OFFSET_STEPS as f64 + 1.0));
-                out.push(Voxel {
-                    index: [ix, iy, iz],
-                    position: [(ix as f64 + o[0]) * self.size, (iy as f64 + o[1]) * self.size, (iz as f64 + o[2]) * self.size],
-                    rgb: r.rgb.map(|c| ((c as u32 + 128) >> 8).min(255) as u8),
-                    count: r.count as u32,
-                });
+    pub fn finish(self) -> Result<Vec<Voxel>, VoxelError> {
+        let grid = self.finish_stream()?;
+        let mut out = Vec::with_capacity(grid.len_hint());
+        grid.try_for_each(|v| {
+            out.push(v);
+            Ok::<(), VoxelError>(())
+        })?;
+        Ok(out)
+    }
+}
+
+/// A finished grid: in memory, or the sorted runs of a grid that spilled.
+#[derive(Debug)]
+pub struct FinishedGrid {
+    size: f64,
+    source: Finished,
+}
+
+#[derive(Debug)]
+enum Finished {
+    Memory { tiles: Vec<(u64, Vec<VoxelRecord>)>, voxels: usize },
+    Spilled(Spill),
+}
+
+impl FinishedGrid {
+    pub fn voxel_size(&self) -> f64 {
+        self.size
+    }
+
+    /// Run files behind the grid (0: in memory).
+    pub fn runs(&self) -> usize {
+        match &self.source {
+            Finished::Memory { .. } => 0,
+            Finished::Spilled(s) => s.runs.len(),
+        }
+    }
+
+    /// Bytes of the run files.
+    pub fn spilled_bytes(&self) -> u64 {
+        match &self.source {
+            Finished::Memory { .. } => 0,
+            Finished::Spilled(s) => s.records * RUN_RECORD_BYTES as u64,
+        }
+    }
+
+    /// The exact voxel count in memory; for spilled grids an upper bound (voxels seen in
+    /// several runs count in each).
+    pub fn len_hint(&self) -> usize {
+        match &self.source {
+            Finished::Memory { voxels, .. } => *voxels,
+            Finished::Spilled(s) => s.records as usize,
+        }
+    }
+
+    /// Calls `f` with every occupied voxel in key order (tile-major, then local x, y, z).
+    pub fn try_for_each<E: From<VoxelError>>(&self, mut f: impl FnMut(Voxel) -> Result<(), E>) -> Result<(), E> {
+        match &self.source {
+            Finished::Memory { tiles, .. } => {
+                for (tile, recs) in tiles {
+                    for r in recs {
+                        f(decode(self.size, (tile << 24) | r.local as u64, r))?;
+                    }
+                }
+                Ok(())
+            }
+            Finished::Spilled(spill) => {
+                let mut merge = Merge::open(&spill.runs)?;
+                while let Some((key, r)) = merge.next()? {
+                    f(decode(self.size, key, &r))?;
+                }
+                Ok(())
             }
         }
-        Ok(out)
+    }
+}
+
+fn decode(size: f64, key: u64, r: &VoxelRecord) -> Voxel {
+    let (ix, iy, iz) = unpack_key(key);
+    // Decoded strictly inside the voxel (a centroid on its face would belong to the neighbour
+    // when read back).
+    let o = r.off.map(|q| (q as f64 + 0.5) / (OFFSET_STEPS as f64 + 1.0));
+    Voxel {
+        index: [ix, iy, iz],
+        position: [(ix as f64 + o[0]) * size, (iy as f64 + o[1]) * size, (iz as f64 + o[2]) * size],
+        rgb: r.rgb.map(|c| ((c as u32 + 128) >> 8).min(255) as u8),
+        count: r.count as u32,
+    }
+}
+
+impl Spill {
+    fn create(parent: &Path, max_runs: usize) -> Result<Spill, VoxelError> {
+        static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let dir = parent.join(format!(".voxel-spill-{}-{n}", std::process::id()));
+        std::fs::create_dir_all(&dir).map_err(|source| VoxelError::Spill { path: dir.clone(), source })?;
+        Ok(Spill { dir, runs: Vec::new(), serial: 0, records: 0, max_runs })
+    }
+
+    /// Writes sorted (key, record) pairs as a new run; returns the records written.
+    fn write_run(&mut self, records: impl Iterator<Item = (u64, VoxelRecord)>) -> Result<u64, VoxelError> {
+        let path = self.dir.join(format!("run-{:05}.bin", self.serial));
+        self.serial += 1;
+        let err = |source| VoxelError::Spill { path: path.clone(), source };
+        let file = std::fs::File::create(&path).map_err(err)?;
+        let mut w = BufWriter::with_capacity(1 << 20, file);
+        let mut n = 0u64;
+        let mut buf = [0u8; RUN_RECORD_BYTES];
+        for (key, r) in records {
+            buf[0..8].copy_from_slice(&key.to_le_bytes());
+            buf[8..10].copy_from_slice(&r.count.to_le_bytes());
+            for k in 0..3 {
+                buf[10 + 2 * k..12 + 2 * k].copy_from_slice(&r.off[k].to_le_bytes());
+                buf[16 + 2 * k..18 + 2 * k].copy_from_slice(&r.rgb[k].to_le_bytes());
+            }
+            w.write_all(&buf).map_err(err)?;
+            n += 1;
+        }
+        // A run the disk did not take whole must fail here, not in the merge hours later.
+        w.into_inner().map_err(|e| err(e.into_error()))?.sync_all().map_err(err)?;
+        self.runs.push(path);
+        self.records += n;
+        Ok(n)
+    }
+
+    /// Merges every run into one (combining a voxel's partial means) and deletes the others.
+    fn consolidate(&mut self) -> Result<(), VoxelError> {
+        let old = std::mem::take(&mut self.runs);
+        let before = self.records;
+        self.records = 0;
+        let mut merge = Merge::open(&old)?;
+        let mut failed = None;
+        let records = std::iter::from_fn(|| match merge.next() {
+            Ok(r) => r,
+            Err(e) => {
+                failed = Some(e);
+                None
+            }
+        });
+        let written = self.write_run(records);
+        if let Some(e) = failed {
+            return Err(e);
+        }
+        written?;
+        for p in &old {
+            std::fs::remove_file(p).map_err(|source| VoxelError::Spill { path: p.clone(), source })?;
+        }
+        tracing::debug!(runs = old.len(), records_before = before, records = self.records, "voxel runs consolidated");
+        Ok(())
+    }
+}
+
+/// One run being read in key order.
+struct RunReader {
+    path: PathBuf,
+    r: BufReader<std::fs::File>,
+    left: u64,
+}
+
+impl RunReader {
+    fn open(path: &Path) -> Result<RunReader, VoxelError> {
+        let err = |source| VoxelError::Spill { path: path.to_path_buf(), source };
+        let file = std::fs::File::open(path).map_err(err)?;
+        let len = file.metadata().map_err(err)?.len();
+        if len % RUN_RECORD_BYTES as u64 != 0 {
+            return Err(VoxelError::Run { path: path.into(), reason: format!("{len} bytes is not a whole number of {RUN_RECORD_BYTES}-byte records") });
+        }
+        Ok(RunReader { path: path.into(), r: BufReader::with_capacity(RUN_READ_BUFFER, file), left: len / RUN_RECORD_BYTES as u64 })
+    }
+
+    fn next(&mut self) -> Result<Option<(u64, VoxelRecord)>, VoxelError> {
+        if self.left == 0 {
+            return Ok(None);
+        }
+        let mut b = [0u8; RUN_RECORD_BYTES];
+        self.r.read_exact(&mut b).map_err(|source| VoxelError::Spill { path: self.path.clone(), source })?;
+        self.left -= 1;
+        let u = |i: usize| u16::from_le_bytes([b[i], b[i + 1]]);
+        let key = u64::from_le_bytes(b[0..8].try_into().expect("8 bytes"));
+        Ok(Some((key, VoxelRecord { local: (key & 0xFF_FFFF) as u32, count: u(8), off: [u(10), u(12), u(14)], rgb: [u(16), u(18), u(20)], _pad: 0 })))
+    }
+}
+
+/// K-way merge of sorted runs; equal keys from several runs are combined.
+struct Merge {
+    readers: Vec<RunReader>,
+    heads: Vec<Option<VoxelRecord>>,
+    heap: BinaryHeap<Reverse<(u64, usize)>>,
+}
+
+impl Merge {
+    fn open(runs: &[PathBuf]) -> Result<Merge, VoxelError> {
+        let mut m = Merge { readers: Vec::with_capacity(runs.len()), heads: Vec::with_capacity(runs.len()), heap: BinaryHeap::new() };
+        for (i, p) in runs.iter().enumerate() {
+            let mut r = RunReader::open(p)?;
+            let head = r.next()?;
+            if let Some((key, rec)) = head {
+                m.heap.push(Reverse((key, i)));
+                m.heads.push(Some(rec));
+            } else {
+                m.heads.push(None);
+            }
+            m.readers.push(r);
+        }
+        Ok(m)
+    }
+
+    fn advance(&mut self, i: usize, after: u64) -> Result<(), VoxelError> {
+        match self.readers[i].next()? {
+            Some((key, rec)) => {
+                if key <= after {
+                    return Err(VoxelError::Run { path: self.readers[i].path.clone(), reason: format!("keys out of order ({key:#x} after {after:#x})") });
+                }
+                self.heads[i] = Some(rec);
+                self.heap.push(Reverse((key, i)));
+            }
+            None => self.heads[i] = None,
+        }
+        Ok(())
+    }
+
+    fn next(&mut self) -> Result<Option<(u64, VoxelRecord)>, VoxelError> {
+        let Some(Reverse((key, i))) = self.heap.pop() else { return Ok(None) };
+        let mut rec = self.heads[i].take().expect("a head for every heap entry");
+        self.advance(i, key)?;
+        while let Some(&Reverse((k, j))) = self.heap.peek() {
+            if k != key {
+                break;
+            }
+            self.heap.pop();
+            let other = self.heads[j].take().expect("a head for every heap entry");
+            rec = combine(&rec, &other);
+            self.advance(j, key)?;
+        }
+        Ok(Some((key, rec)))
     }
 }
 
@@ -343,14 +667,16 @@ mod tests {
         }
     }
 
-    #[test]
-    fn matches_a_brute_force_reference_with_small_batches() {
-        let size = 0.01;
+    type Sums = (usize, [f64; 3], [f64; 3]);
+
+    /// Points around an edge of tiles and the origin, several per voxel, and their per-voxel
+    /// sums counted naively.
+    type Reference = BTreeMap<(i64, i64, i64), Sums>;
+
+    fn cloud_and_reference(size: f64) -> (Vec<[f64; 3]>, Vec<[u8; 3]>, Reference) {
         let mut seed = 7;
-        // Points around an edge of tiles and the origin, several per voxel.
         let pts: Vec<[f64; 3]> = (0..50_000).map(|_| [lcg(&mut seed) * 0.3 - 0.15, lcg(&mut seed) * 0.2 + 2.5, lcg(&mut seed) * 0.05 - 0.02]).collect();
         let cols: Vec<[u8; 3]> = (0..pts.len()).map(|i| [(i % 256) as u8, (i * 7 % 256) as u8, 9]).collect();
-        type Sums = (usize, [f64; 3], [f64; 3]);
         let mut reference: BTreeMap<(i64, i64, i64), Sums> = BTreeMap::new();
         for (p, c) in pts.iter().zip(&cols) {
             let k = ((p[0] / size).floor() as i64, (p[1] / size).floor() as i64, (p[2] / size).floor() as i64);
@@ -361,15 +687,19 @@ mod tests {
                 e.2[i] += c[i] as f64;
             }
         }
-        // A small buffer forces many merges of partial means.
-        let mut grid = VoxelGrid::new(size, 1000, usize::MAX).unwrap();
-        grid.add_points(&pts, &cols).unwrap();
-        let out = grid.finish().unwrap();
+        (pts, cols, reference)
+    }
+
+    fn check_against_reference(out: &[Voxel], reference: &Reference, size: f64) {
         assert_eq!(out.len(), reference.len());
         let mut seen = std::collections::HashSet::new();
-        for v in &out {
+        let mut last = None;
+        for v in out {
             let k = ((v.position[0] / size).floor() as i64, (v.position[1] / size).floor() as i64, (v.position[2] / size).floor() as i64);
             assert!(seen.insert(k), "two output points in voxel {k:?}");
+            let key = pack_key(k.0, k.1, k.2);
+            assert!(last.is_none_or(|l| l < key), "voxels out of key order");
+            last = Some(key);
             let (n, s, c) = reference[&k];
             assert_eq!(v.count as usize, n);
             for i in 0..3 {
@@ -378,6 +708,66 @@ mod tests {
                 assert!((v.rgb[i] as f64 - c[i] / n as f64).abs() <= 0.6, "{v:?} vs {c:?}/{n}");
             }
         }
+    }
+
+    #[test]
+    fn matches_a_brute_force_reference_with_small_batches() {
+        let size = 0.01;
+        let (pts, cols, reference) = cloud_and_reference(size);
+        // A small buffer forces many merges of partial means.
+        let mut grid = VoxelGrid::new(size, 1000, usize::MAX).unwrap();
+        grid.add_points(&pts, &cols).unwrap();
+        check_against_reference(&grid.finish().unwrap(), &reference, size);
+    }
+
+    #[test]
+    fn a_grid_that_spills_gives_the_voxels_of_one_that_does_not() {
+        let size = 0.01;
+        let (pts, cols, reference) = cloud_and_reference(size);
+        let dir = tempfile::tempdir().unwrap();
+        // A budget of ~500 voxels: a run every few batches, the same voxels in many runs, and
+        // (at most 3 runs) consolidations on the way.
+        for max_runs in [3, MAX_RUNS] {
+            let mut grid = VoxelGrid::new(size, 1024, 500 * BYTES_PER_VOXEL).unwrap().spill_to_with_max_runs(dir.path(), max_runs).unwrap();
+            grid.add_points(&pts, &cols).unwrap();
+            assert!(grid.runs() >= 1 && grid.records() as usize >= reference.len());
+            let finished = grid.finish_stream().unwrap();
+            assert!(finished.runs() <= max_runs && finished.spilled_bytes() > 0);
+            let mut first = Vec::new();
+            finished.try_for_each(|v| {
+                first.push(v);
+                Ok::<_, VoxelError>(())
+            }).unwrap();
+            check_against_reference(&first, &reference, size);
+            // A second pass reads the same voxels.
+            let mut second = Vec::new();
+            finished.try_for_each(|v| {
+                second.push(v);
+                Ok::<_, VoxelError>(())
+            }).unwrap();
+            assert_eq!(first, second);
+            let spill_dir = std::fs::read_dir(dir.path()).unwrap().next().unwrap().unwrap().path();
+            drop(finished);
+            assert!(!spill_dir.exists(), "the spill folder outlives the grid");
+        }
+    }
+
+    #[test]
+    fn a_damaged_run_is_an_error_naming_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut grid = VoxelGrid::new(0.01, 1024, 10 * BYTES_PER_VOXEL).unwrap().spill_to(dir.path()).unwrap();
+        let r = (0..5000).try_for_each(|i| grid.add([i as f64 * 0.02, 0.0, 0.0], [0; 3]));
+        r.unwrap();
+        let finished = grid.finish_stream().unwrap();
+        let Finished::Spilled(spill) = &finished.source else { panic!("did not spill") };
+        let run = spill.runs[0].clone();
+        let len = std::fs::metadata(&run).unwrap().len();
+        std::fs::OpenOptions::new().write(true).open(&run).unwrap().set_len(len - 5).unwrap();
+        let e = finished.try_for_each(|_| Ok::<_, VoxelError>(())).unwrap_err();
+        assert!(e.to_string().contains(run.to_str().unwrap()) && e.to_string().contains("not a whole number"), "{e}");
+        // A spill folder that cannot be made is an error naming it.
+        let e = VoxelGrid::new(0.01, 1024, 1).unwrap().spill_to(Path::new("/proc/no-such-dir")).unwrap_err();
+        assert!(e.to_string().contains("/proc/no-such-dir"), "{e}");
     }
 
     #[test]
