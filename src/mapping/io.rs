@@ -325,13 +325,12 @@ impl LasWriter {
     /// Projects a chunk to UTM (over all cores) and writes it.
     pub fn push_chunk(&mut self, points: &[MapPoint]) -> Result<(), MapIoError> {
         use rayon::prelude::*;
-        let (origin, zone) = (&self.origin, &self.zone);
+        let (origin, zone) = (&self.origin, self.zone);
         let geo: Vec<[f64; 3]> = points
-            .par_iter()
-            .map(|p| {
-                let (lat, lon, h) = origin.to_geodetic(crate::geom::Vec3::new(p.position[0] as f64, p.position[1] as f64, p.position[2] as f64));
-                let (e, n) = zone.project(lat, lon);
-                [e, n, h]
+            .par_chunks(1 << 16)
+            .flat_map_iter(|chunk| {
+                let mut conv = super::utm::EnuToUtm::new(origin, zone);
+                chunk.iter().map(move |p| conv.convert(p.position.map(|v| v as f64))).collect::<Vec<_>>()
             })
             .collect();
         let e = io(&self.path);

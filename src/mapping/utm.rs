@@ -63,6 +63,60 @@ impl UtmZone {
     }
 }
 
+/// ENU about `origin` to (UTM easting, northing, ellipsoidal height), trilinear between exact
+/// conversions at the corners of `CELL_M` cells. The map is smooth to 1/R (R the Earth's
+/// radius), so the interpolation is off by at most about CELL_M^2 / 8 / R = 0.3 um, far below
+/// LAS's 1 mm scale, while an exact conversion per point (ENU -> ECEF -> geodetic -> Krueger
+/// series) was most of the output stage's time. Points arriving in voxel order reuse a cell.
+pub struct EnuToUtm {
+    origin: crate::geodesy::EnuFrame,
+    zone: UtmZone,
+    cells: std::collections::HashMap<(i64, i64, i64), [[f64; 3]; 8]>,
+}
+
+impl EnuToUtm {
+    pub const CELL_M: f64 = 4.0;
+    /// Cells remembered before the cache starts again (bounds its memory to ~20 MB).
+    const MAX_CELLS: usize = 100_000;
+
+    pub fn new(origin: &crate::geodesy::EnuFrame, zone: UtmZone) -> EnuToUtm {
+        EnuToUtm { origin: *origin, zone, cells: std::collections::HashMap::new() }
+    }
+
+    /// The exact conversion.
+    pub fn exact(&self, p: [f64; 3]) -> [f64; 3] {
+        let (lat, lon, h) = self.origin.to_geodetic(crate::geom::Vec3::new(p[0], p[1], p[2]));
+        let (e, n) = self.zone.project(lat, lon);
+        [e, n, h]
+    }
+
+    pub fn convert(&mut self, p: [f64; 3]) -> [f64; 3] {
+        let c = p.map(|v| (v / Self::CELL_M).floor());
+        let key = (c[0] as i64, c[1] as i64, c[2] as i64);
+        if !self.cells.contains_key(&key) {
+            if self.cells.len() >= Self::MAX_CELLS {
+                self.cells.clear();
+            }
+            let mut corners = [[0.0; 3]; 8];
+            for (k, corner) in corners.iter_mut().enumerate() {
+                let q = [0, 1, 2].map(|a| (c[a] + ((k >> a) & 1) as f64) * Self::CELL_M);
+                *corner = self.exact(q);
+            }
+            self.cells.insert(key, corners);
+        }
+        let corners = &self.cells[&key];
+        let t = [0, 1, 2].map(|a| p[a] / Self::CELL_M - c[a]);
+        let mut out = [0.0; 3];
+        for (k, corner) in corners.iter().enumerate() {
+            let w: f64 = (0..3).map(|a| if (k >> a) & 1 == 1 { t[a] } else { 1.0 - t[a] }).product();
+            for a in 0..3 {
+                out[a] += w * corner[a];
+            }
+        }
+        out
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -84,5 +138,27 @@ mod tests {
             assert!((e - we).abs() < 1e-3 && (n - wn).abs() < 1e-3, "{e} {n}");
         }
         assert!(z.wkt().contains("central_meridian\",15]") && z.wkt().ends_with("\"32633\"]]"));
+    }
+
+    #[test]
+    fn interpolated_conversion_is_the_exact_one_to_a_micrometre() {
+        let origin = crate::geodesy::EnuFrame::new(40.4545, 17.9085, 80.0);
+        let zone = UtmZone::of(origin.lat_deg, origin.lon_deg);
+        let mut conv = EnuToUtm::new(&origin, zone);
+        let mut seed = 11u64;
+        let mut rnd = |span: f64| {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * span
+        };
+        let mut worst = 0.0f64;
+        for _ in 0..20_000 {
+            // Up to 10 km from the origin (the grid reaches 10.5 km at 1 cm), 200 m up or down.
+            let p = [rnd(20_000.0), rnd(20_000.0), rnd(400.0)];
+            let (a, b) = (conv.convert(p), conv.exact(p));
+            for k in 0..3 {
+                worst = worst.max((a[k] - b[k]).abs());
+            }
+        }
+        assert!(worst < 1e-5, "worst {worst} m");
     }
 }
