@@ -295,12 +295,24 @@ pub struct DeviceConfig {
     /// RTK corrections forwarded to the receiver (kinds `zed-f9p`, `sim-zed-f9p`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub corrections: Option<CorrectionsConfig>,
-    /// `[device.d435]`: streams, resolution, rate and options of a D435 (kind `d435`).
+    /// `[device.d435]`: streams, resolution, rate and options of a D435 (kind `d435`). Kind
+    /// `sim-d435` takes only its `global_time` (resolution and rate come from `sim.profile`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub d435: Option<sensorbox_realsense::D435Settings>,
     /// `[device.t265]`: fisheye streams and mapping options of a T265 (kind `t265`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub t265: Option<sensorbox_realsense::T265Settings>,
+}
+
+/// The keys of `[device.d435]` that kind `sim-d435` takes.
+const SIM_D435_KEYS: &[&str] = &["global_time"];
+
+impl DeviceConfig {
+    /// Whether a simulated D435 models librealsense global time (`[device.d435] global_time`):
+    /// on unless set to false, as on the real box (config/sensorbox.toml).
+    pub fn sim_global_time(&self) -> bool {
+        self.d435.as_ref().and_then(|s| s.global_time).unwrap_or(true)
+    }
 }
 
 /// `[device.corrections]`: where RTCM3 corrections come from; exactly one of `ntrip` and
@@ -427,6 +439,7 @@ impl BoxConfig {
     pub fn parse(text: &str, path: &Path) -> Result<BoxConfig, ConfigError> {
         let cfg: BoxConfig = toml::from_str(text).map_err(|e| ConfigError::Invalid { path: path.into(), message: e.to_string() })?;
         cfg.validate().map_err(|message| ConfigError::Invalid { path: path.into(), message })?;
+        Self::check_sim_d435_keys(&cfg, text).map_err(|message| ConfigError::Invalid { path: path.into(), message })?;
         Ok(cfg)
     }
 
@@ -438,6 +451,28 @@ impl BoxConfig {
     /// The built-in simulated box.
     pub fn simulated() -> BoxConfig {
         BoxConfig::parse(SIM_CONFIG, Path::new("config/sim.toml (built in)")).expect("the built-in config is valid")
+    }
+
+    /// A `[device.d435]` table of kind `sim-d435` holds only [`SIM_D435_KEYS`]: the real
+    /// camera's other settings (resolution, streams, options) would be silently ignored by the
+    /// simulator, so they are refused. Read from the text, as the typed table fills defaults.
+    fn check_sim_d435_keys(cfg: &BoxConfig, text: &str) -> Result<(), String> {
+        let raw: toml::Table = toml::from_str(text).map_err(|e| e.to_string())?;
+        let Some(devices) = raw.get("device").and_then(|d| d.as_array()) else { return Ok(()) };
+        for (i, (d, raw_d)) in cfg.devices.iter().zip(devices).enumerate() {
+            if d.kind != DeviceKind::SimD435 {
+                continue;
+            }
+            if let Some(t) = raw_d.get("d435").and_then(|t| t.as_table()) {
+                if let Some(k) = t.keys().find(|k| !SIM_D435_KEYS.contains(&k.as_str())) {
+                    return Err(format!(
+                        "device[{i}].d435 ({:?}): kind sim-d435 takes only {SIM_D435_KEYS:?} here, not `{k}` (the simulated camera's resolution and rate come from sim.profile)",
+                        d.name
+                    ));
+                }
+            }
+        }
+        Ok(())
     }
 
     fn validate(&self) -> Result<(), String> {
@@ -456,8 +491,8 @@ impl BoxConfig {
                 c.check(&format!("device[{i}].corrections ({:?})", d.name))?;
             }
             if let Some(c) = &d.d435 {
-                if d.kind != DeviceKind::D435 {
-                    return Err(format!("device[{i}].d435 ({:?}): only kind d435 takes a [device.d435] table, not {}", d.name, d.kind.as_str()));
+                if !matches!(d.kind, DeviceKind::D435 | DeviceKind::SimD435) {
+                    return Err(format!("device[{i}].d435 ({:?}): only kinds d435 and sim-d435 take a [device.d435] table, not {}", d.name, d.kind.as_str()));
                 }
                 c.check().map_err(|e| format!("device[{i}].d435 ({:?}): {e}", d.name))?;
             }
@@ -592,9 +627,25 @@ mod tests {
         let e = parse("[device.d435]\nlaserpower = 1.0\n", "d435").unwrap_err().to_string();
         assert!(e.contains("laserpower"), "{e}");
         let e = parse("[device.d435]\n", "mti300").unwrap_err().to_string();
-        assert!(e.contains("only kind d435"), "{e}");
+        assert!(e.contains("only kinds d435 and sim-d435"), "{e}");
         let e = parse("[device.t265]\nmapping = true\n", "d435").unwrap_err().to_string();
         assert!(e.contains("only kind t265"), "{e}");
+    }
+
+    #[test]
+    fn sim_d435_takes_global_time_only_and_defaults_to_it_on() {
+        let parse = |extra: &str| BoxConfig::parse(&format!("[[device]]\nname = \"c\"\nkind = \"sim-d435\"\n{extra}"), Path::new("s.toml"));
+        assert!(parse("").unwrap().devices[0].sim_global_time());
+        assert!(parse("d435 = { global_time = true }\n").unwrap().devices[0].sim_global_time());
+        assert!(!parse("[device.d435]\nglobal_time = false\n").unwrap().devices[0].sim_global_time());
+        let e = parse("d435 = { global_time = false, fps = 30 }\n").unwrap_err().to_string();
+        assert!(e.starts_with("s.toml: ") && e.contains("device[0].d435") && e.contains("`fps`") && e.contains("sim.profile"), "{e}");
+        // A typo is refused by name, as everywhere.
+        let e = parse("d435 = { global_tme = false }\n").unwrap_err().to_string();
+        assert!(e.contains("global_tme"), "{e}");
+        // The built-in simulated box follows the real one: global time on every camera.
+        let sim = BoxConfig::simulated();
+        assert!(sim.devices.iter().filter(|d| d.kind == DeviceKind::SimD435).all(|d| d.sim_global_time()));
     }
 }
 

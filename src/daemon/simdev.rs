@@ -21,6 +21,7 @@ use crate::geom::Pose;
 use crate::sample::*;
 use crate::sim::camera::{D435Profile, D435Sim};
 use crate::sim::rng::Rng;
+use crate::sim::camera_time::CameraTimestamps;
 use crate::sim::run::{camera_stream_topics, frameset_samples, plan_device, stream_pose_in_link, CameraTopics};
 use crate::sim::sensors::{self, DeviceClock, SimMeasurement};
 use crate::sim::world::{SimWorld, TRUTH_RATE};
@@ -159,6 +160,7 @@ struct LiveCamera {
     latest: Arc<(Mutex<Option<Arc<Rendered>>>, Condvar)>,
     topics: CameraTopics,
     clock: DeviceClock,
+    timestamps: CameraTimestamps,
     first: f64,
     period: f64,
     color_phase: f64,
@@ -173,6 +175,7 @@ impl LiveCamera {
         let profile = profile(&world);
         let mut rng = world.root.fork(&cfg.name);
         let clock = DeviceClock::random(&mut rng, 30.0);
+        let timestamps = CameraTimestamps::new(&rng, clock, cfg.sim_global_time(), world.start.real_ns as i64);
         let latest: Arc<(Mutex<Option<Arc<Rendered>>>, Condvar)> = Arc::new((Mutex::new(None), Condvar::new()));
         let topics = camera_stream_topics(&cfg.name, &profile);
         // Renderer: newest pose first, as fast as the machine allows, at low priority so it
@@ -215,6 +218,7 @@ impl LiveCamera {
             latest,
             topics,
             clock,
+            timestamps,
             period,
             rng,
             k: 0,
@@ -260,7 +264,7 @@ impl Producer for LiveCamera {
                 (!drop_stereo, 0.0, rendered.ir1.clone()),
                 (!drop_stereo, 0.0, rendered.ir2.clone()),
             ];
-            let mut out = frameset_samples(&self.topics, images, &self.clock, t, k, host);
+            let mut out = frameset_samples(&self.topics, images, &self.timestamps, t, k, host);
             for s in &mut out {
                 s.stamp_ns = self.stamps.entry(s.stream.clone()).or_insert_with(|| StampEstimator::new(10.0)).stamp(s.device_time, host.real_ns);
             }

@@ -11,7 +11,9 @@ pub mod sync;
 pub mod trajectory;
 
 /// One simulated session shared by the reader stage's tests (rendering is the cost): small
-/// profile, 3 s at rest, frame drops raised to 5 % so that misses are many and countable.
+/// profile, 3 s at rest, frame drops raised to 5 % so that misses are many and countable. The
+/// cameras stamp on their own clocks (`global_time = false`), so the tests exercise the
+/// receive-time clock fit; host-clock stamps are tested in `sync` on synthetic frames.
 #[cfg(test)]
 pub(crate) mod test_session {
     use std::path::PathBuf;
@@ -31,6 +33,9 @@ pub(crate) mod test_session {
             config.sim.profile = SimProfile::Small;
             config.sim.seed = SEED;
             config.sim.frame_drop_probability = DROP_PROBABILITY;
+            for d in config.devices.iter_mut().filter(|d| d.kind == crate::config::DeviceKind::SimD435) {
+                d.d435 = Some(sensorbox_realsense::D435Settings { global_time: Some(false), ..Default::default() });
+            }
             let out = run(&SimOptions { out_root: tmp.path().into(), name: "reader-tests".into(), duration: Some(3.0), config }).unwrap();
             (tmp, out.session_dir)
         })

@@ -3,6 +3,7 @@
 
 pub mod base_station;
 pub mod camera;
+pub mod camera_time;
 pub mod layout;
 pub mod rng;
 pub mod run;

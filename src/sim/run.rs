@@ -14,6 +14,7 @@ use crossbeam_channel::{bounded, Receiver};
 use tracing::info;
 
 use super::camera::{self, CameraIntrinsics, D435Frames, D435Profile, D435Sim};
+use super::camera_time::CameraTimestamps;
 use super::layout::VineyardLayout;
 use super::rng::Rng;
 use super::scene::Vineyard;
@@ -191,12 +192,15 @@ pub(crate) fn plan_device(d: &DeviceConfig, profile: &D435Profile) -> Result<Dev
             let mut info = base_info(d, "Intel RealSense D435");
             info.depth_scale = Some(camera::DEPTH_SCALE_M);
             let fps = profile.fps as f64;
+            // librealsense global time puts the frames on the host clock (camera_time.rs).
+            let domain = if d.sim_global_time() { TimeDomain::Host } else { TimeDomain::Device };
+            info.details.insert("global_time".into(), d.sim_global_time().to_string());
             for s in CAMERA_STREAMS {
                 let frame = format!("{name}_{s}_optical_frame");
                 frames.push(StaticTransform { parent: link.clone(), child: frame.clone(), pose: stream_pose_in_link(s) });
                 let (image, cinfo) = camera_topics(name, s);
-                streams.push(stream(&image, "sensor_msgs/msg/Image", Qos::SensorData, name, &frame, fps, TimeDomain::Device));
-                streams.push(stream(&cinfo, "sensor_msgs/msg/CameraInfo", Qos::SensorData, name, &frame, fps, TimeDomain::Device));
+                streams.push(stream(&image, "sensor_msgs/msg/Image", Qos::SensorData, name, &frame, fps, domain));
+                streams.push(stream(&cinfo, "sensor_msgs/msg/CameraInfo", Qos::SensorData, name, &frame, fps, domain));
                 info.intrinsics.insert(s.to_string(), stream_intrinsics(profile, s));
             }
             info.details.insert("profile".into(), profile_name(profile).to_string());
@@ -291,12 +295,13 @@ pub(crate) fn camera_stream_topics(cam: &str, profile: &D435Profile) -> CameraTo
 }
 
 /// The samples of one D435 frame set as they reach the host: each kept image (colour, depth,
-/// IR1, IR2, in `CAMERA_STREAMS` order) with its camera_info, stamped on the camera's clock at
-/// `t` plus the stream's phase. `stamp_ns` is left 0 for the caller's estimator.
+/// IR1, IR2, in `CAMERA_STREAMS` order) with its camera_info, timestamped as librealsense would
+/// for a frame rendered at true time `t` plus the stream's phase (device or global time,
+/// [`CameraTimestamps`]). `stamp_ns` is left 0 for the caller's estimator.
 pub(crate) fn frameset_samples(
     topics: &CameraTopics,
     images: [(bool, f64, Arc<[u8]>); 4],
-    clock: &DeviceClock,
+    timestamps: &CameraTimestamps,
     t: f64,
     seq: u64,
     host: HostTime,
@@ -309,7 +314,7 @@ pub(crate) fn frameset_samples(
         }
         let (image_topic, info_topic, frame, k_info) = &topics[i];
         let format = FORMATS[i];
-        let device_time = DeviceTime { domain: TimeDomain::Device, ns: clock.device_ns(t + phase) };
+        let device_time = timestamps.device_time(t + phase);
         let image = Image { width: k_info.width, height: k_info.height, format, step: k_info.width * format.bytes_per_pixel(), data };
         for (stream, payload) in [(image_topic, Payload::Image(image)), (info_topic, Payload::CameraInfo(k_info.clone()))] {
             samples.push(Sample { stream: stream.clone(), seq, device_time, host_time: host, stamp_ns: 0, frame_id: frame.clone(), payload });
@@ -321,7 +326,7 @@ pub(crate) fn frameset_samples(
 /// A camera rendering its framesets on its own thread, `queue` framesets ahead of the writer.
 #[allow(clippy::too_many_arguments)]
 fn camera_source(
-    name: &str,
+    d: &DeviceConfig,
     profile: D435Profile,
     mount: Pose,
     scene: Arc<Vineyard>,
@@ -331,11 +336,13 @@ fn camera_source(
     mut rng: Rng,
 ) -> Source {
     let (tx, rx) = bounded::<Arrival>(2);
-    let name = name.to_string();
+    let name = d.name.clone();
+    let global_time = d.sim_global_time();
     std::thread::Builder::new()
         .name(format!("render-{name}"))
         .spawn(move || {
             let dev_clock = DeviceClock::random(&mut rng, 30.0);
+            let timestamps = CameraTimestamps::new(&rng, dev_clock, global_time, clock.start.real_ns as i64);
             let mut cam = D435Sim::new(profile, &mut rng.fork("render"));
             // One render thread per camera already; more would only contend for the cores.
             cam.threads = 1;
@@ -368,7 +375,7 @@ fn camera_source(
                     (!drop_stereo, 0.0, Arc::from(frames.ir1)),
                     (!drop_stereo, 0.0, Arc::from(frames.ir2)),
                 ];
-                let samples = frameset_samples(&topics, images, &dev_clock, t, k, host);
+                let samples = frameset_samples(&topics, images, &timestamps, t, k, host);
                 if tx.send(Arrival { host, samples }).is_err() {
                     return; // the writer stopped
                 }
@@ -448,7 +455,7 @@ pub fn run(opts: &SimOptions) -> Result<SimOutcome, SimError> {
         let mount = d.mount.pose();
         let mut rng = root.fork(&d.name);
         let source: Source = match d.kind {
-            DeviceKind::SimD435 => camera_source(&d.name, profile, mount, scene.clone(), traj.clone(), clock, sim.frame_drop_probability, rng),
+            DeviceKind::SimD435 => camera_source(d, profile, mount, scene.clone(), traj.clone(), clock, sim.frame_drop_probability, rng),
             DeviceKind::SimT265 => {
                 let ms = sensors::simulate_t265(&traj, &mount, T265_RATE, &sensors::T265Errors::default(), &mut rng);
                 measurement_source(ms, &format!("/{}/odom/sample", d.name), &format!("{}_odom_frame", d.name), clock)
