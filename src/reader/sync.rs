@@ -12,6 +12,10 @@
 //!    rate, too few frames), its `header.stamp` is used and the fit says so.
 //!    The minimum latency itself is not observable from one-way receive times: it stays in every
 //!    time as a constant bias of the device (as in `header.stamp`, see `docs/time-model.md`).
+//!    A stream whose stamps are on the host clock already (manifest time domain `host`: a D435
+//!    with librealsense global time, the box's setting) is fitted the same way to its
+//!    `header.stamp` instead of its receive time (`stamp-envelope`): those stamps carry no
+//!    latency, and the receive-time line would add the minimum latency back (15-35 ms).
 //! 2. **Assignment** ([`assign`]): for each reference time, at most one frame of each other stream
 //!    within the tolerance, each frame used at most once, chosen globally (the monotone one-to-one
 //!    assignment with the most matches and then the least total |delta|), never filled in.
@@ -66,7 +70,8 @@ pub struct Frame {
 /// How a stream's frame times were mapped to the session clock, and how well.
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct ClockFit {
-    /// `counter-envelope` (the fit above) or `header-stamp` (fallback).
+    /// `counter-envelope` (the fit above on receive times), `stamp-envelope` (on host-clock
+    /// stamps) or `header-stamp` (fallback).
     pub method: String,
     /// Why the fallback was taken (empty for a fit).
     pub note: String,
@@ -77,7 +82,8 @@ pub struct ClockFit {
     pub period_ns: f64,
     /// Device clock rate against the host: `period / nominal period - 1`, in ppm.
     pub drift_ppm: f64,
-    /// Receive time minus fitted time (the latency above the minimum), ms: mean and max.
+    /// Receive time minus fitted time (the latency above the minimum; with `stamp-envelope`
+    /// the whole latency), ms: mean and max.
     pub excess_latency_mean_ms: f64,
     pub excess_latency_max_ms: f64,
     /// `header.stamp` minus fitted time (what the online estimator differed by), ms.
@@ -167,7 +173,8 @@ pub fn load_streams(session: &SessionReader, topics: &[String]) -> Result<(Vec<I
         }
         let nominal_period_ns = if rate > 0.0 { 1e9 / rate } else { median_period(&frames) };
         let sequence_gaps = frames.windows(2).map(|w| w[1].seq.saturating_sub(w[0].seq + 1)).sum();
-        let clock = fit_clock(&mut frames, nominal_period_ns);
+        let stamps_on_host = info.is_some_and(|s| s.time_domain == crate::sample::TimeDomain::Host);
+        let clock = fit_clock(&mut frames, nominal_period_ns, stamps_on_host);
         frames.sort_by_key(|f| (f.t_ns, f.ordinal));
         let frame_id = if r.frame_id.is_empty() { info.map(|s| s.frame_id.clone()).unwrap_or_default() } else { r.frame_id };
         streams.push(ImageStream { topic, short, device, kind, frame_id, nominal_period_ns, frames, sequence_gaps, clock });
@@ -257,8 +264,9 @@ pub fn lower_envelope_bounded(points: &[(f64, f64)], b_lo: f64, b_hi: f64) -> Op
 /// tens of ppm; a steeper envelope over a short span is latency noise, not drift.
 pub const MAX_DRIFT: f64 = 100e-6;
 
-/// Fits the stream's clock (module docs) and sets every frame's `t_ns`.
-fn fit_clock(frames: &mut [Frame], nominal_period_ns: f64) -> ClockFit {
+/// Fits the stream's clock (module docs) and sets every frame's `t_ns`: the lower envelope of
+/// receive times, or of the stamps when `stamps_on_host` (they are session-clock times already).
+fn fit_clock(frames: &mut [Frame], nominal_period_ns: f64, stamps_on_host: bool) -> ClockFit {
     let fallback = |frames: &mut [Frame], note: String| {
         for f in frames.iter_mut() {
             f.t_ns = f.stamp_ns;
@@ -283,8 +291,9 @@ fn fit_clock(frames: &mut [Frame], nominal_period_ns: f64) -> ClockFit {
         return fallback(frames, "no nominal rate".into());
     }
     let seq0 = frames.iter().map(|f| f.seq).min().unwrap_or(0);
-    let log0 = frames.iter().map(|f| f.log_ns).min().unwrap_or(0);
-    let mut pts: Vec<(f64, f64)> = frames.iter().map(|f| ((f.seq - seq0) as f64, (f.log_ns - log0) as f64)).collect();
+    let observed = |f: &Frame| if stamps_on_host { f.stamp_ns } else { f.log_ns };
+    let log0 = frames.iter().map(observed).min().unwrap_or(0);
+    let mut pts: Vec<(f64, f64)> = frames.iter().map(|f| ((f.seq - seq0) as f64, (observed(f) - log0) as f64)).collect();
     pts.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
     let Some(((a, b), bounded)) = lower_envelope_bounded(&pts, nominal_period_ns * (1.0 - MAX_DRIFT), nominal_period_ns * (1.0 + MAX_DRIFT)) else {
         return fallback(frames, "counter does not advance".into());
@@ -295,13 +304,16 @@ fn fit_clock(frames: &mut [Frame], nominal_period_ns: f64) -> ClockFit {
     let excess: Vec<f64> = frames.iter().map(|f| (f.log_ns - fitted(f)) as f64 / 1e6).collect();
     let mut sorted = excess.clone();
     sorted.sort_by(f64::total_cmp);
-    let p95 = sorted[(sorted.len() * 95) / 100];
-    // A fixed-rate stream: the period within 1000 ppm of nominal, and receive times near the
-    // line (95 % within half a period). Anything else is not this model.
+    let mut above: Vec<f64> = frames.iter().map(|f| (observed(f) - fitted(f)) as f64 / 1e6).collect();
+    above.sort_by(f64::total_cmp);
+    let p95 = above[(above.len() * 95) / 100];
+    // A fixed-rate stream: the period within 1000 ppm of nominal, and the fitted times (receive
+    // times or stamps) near the line (95 % within half a period). Anything else is not this model.
     if p95 > nominal_period_ns / 2e6 {
+        let what = if stamps_on_host { "stamps" } else { "receive times" };
         return fallback(
             frames,
-            format!("not a fixed-rate stream: period {:.3} ms against nominal {:.3} ms, 95 % of receive times within {p95:.1} ms of the line", b / 1e6, nominal_period_ns / 1e6),
+            format!("not a fixed-rate stream: period {:.3} ms against nominal {:.3} ms, 95 % of {what} within {p95:.1} ms of the line", b / 1e6, nominal_period_ns / 1e6),
         );
     }
     let stamp_diff: Vec<f64> = frames.iter().map(|f| (f.stamp_ns - fitted(f)) as f64 / 1e6).collect();
@@ -309,7 +321,7 @@ fn fit_clock(frames: &mut [Frame], nominal_period_ns: f64) -> ClockFit {
         f.t_ns = fitted(f);
     }
     ClockFit {
-        method: "counter-envelope".into(),
+        method: if stamps_on_host { "stamp-envelope" } else { "counter-envelope" }.into(),
         note: if bounded { format!("drift not resolved over this span: held at the {:.0} ppm bound", drift * 1e6) } else { String::new() },
         offset_ns: log0 + a.round() as i64,
         seq0,
@@ -655,7 +667,7 @@ impl SyncResult {
         let devices = devices
             .into_iter()
             .map(|(d, ss)| {
-                let mut drifts: Vec<f64> = ss.iter().filter(|s| s.clock.method == "counter-envelope").map(|s| s.clock.drift_ppm).collect();
+                let mut drifts: Vec<f64> = ss.iter().filter(|s| s.clock.method != "header-stamp").map(|s| s.clock.drift_ppm).collect();
                 drifts.sort_by(f64::total_cmp);
                 let first = ss.iter().flat_map(|s| s.frames.first()).min_by_key(|f| f.log_ns);
                 DeviceClockSummary {
@@ -863,6 +875,39 @@ mod tests {
             assert!(p.1 >= a + b * p.0 - 1e-3);
         }
         assert!(lower_envelope(&[(1.0, 2.0)]).is_none());
+    }
+
+    #[test]
+    fn host_clock_stamps_are_fitted_on_the_stamps_not_the_receive_times() {
+        // A global-time camera at 15 fps with 20 ppm of drift: stamps within 1.5 ms of the
+        // acquisition, receive times 15-35 ms after it.
+        let mut rng = crate::sim::rng::Rng::new(7);
+        let mut uniform = || rng.uniform();
+        let (t0, period) = (1_700_000_000_000_000_000i64, 1e9 / 15.0 * (1.0 + 20e-6));
+        let acq: Vec<i64> = (0..200).map(|k| t0 + (k as f64 * period) as i64).collect();
+        let frames = |on_host: bool, uniform: &mut dyn FnMut() -> f64| -> (Vec<Frame>, ClockFit) {
+            let mut f: Vec<Frame> = acq
+                .iter()
+                .enumerate()
+                .map(|(k, &t)| {
+                    let stamp = t + ((uniform() - 0.5) * 3e6) as i64;
+                    Frame { ordinal: k as u64, seq: k as u64, stamp_ns: stamp, log_ns: t + (15e6 + uniform() * 20e6) as i64, t_ns: stamp }
+                })
+                .collect();
+            let c = fit_clock(&mut f, 1e9 / 15.0, on_host);
+            (f, c)
+        };
+        let (f, c) = frames(true, &mut uniform);
+        assert_eq!(c.method, "stamp-envelope", "{c:?}");
+        assert!((c.drift_ppm - 20.0).abs() < 15.0, "{c:?}");
+        for (fr, &t) in f.iter().zip(&acq) {
+            assert!((fr.t_ns - t).abs() < 2_000_000, "fitted {} vs acquisition {t}", fr.t_ns);
+        }
+        assert!(c.excess_latency_mean_ms > 15.0 && c.stamp_minus_fit_max_abs_ms < 3.5, "{c:?}");
+        // The receive-time fit of the same stream keeps the minimum latency (what it must not be used for).
+        let (f, c) = frames(false, &mut uniform);
+        assert_eq!(c.method, "counter-envelope");
+        assert!(f.iter().zip(&acq).all(|(fr, &t)| fr.t_ns - t > 14_000_000), "{c:?}");
     }
 
     #[test]
