@@ -179,9 +179,14 @@ fn fuse_available() -> bool {
 /// The goal with fused poses is mean <= 2 cm and p95 <= 5 cm. On the small camera
 /// profile CI can afford (half the full profile's focal length, so twice its depth noise at a
 /// given range) the map with *true* poses already sits at about 1.8 / 4.5 cm, and fused poses
-/// gave 2.05 / 5.15 cm on this session (seed 23, 14 s): the absolute goal is not shown here. What
-/// this test holds the fusion to: its map is close to the true-pose map of the same session
-/// (what the poses cost the map), within loose absolute bounds, and far better than GNSS-only.
+/// give 2.06 / 5.18 cm on this session (seed 23, 14 s): the absolute goal is not shown here.
+/// Camera timing is not what is missing: the cameras stamp with librealsense global time as on
+/// the box (docs/time-model.md), and their own clocks' 15 ms bias gave 2.05 / 5.15 cm. The rest
+/// is the fused position (replaced by the truth: 1.83 / 4.56 cm), mostly its height (1.2 cm mean
+/// error, the RTK vertical noise averaged over the fixed spans; true height alone: 1.90 / 4.66).
+/// What this test holds the fusion to: its map is close to the true-pose map of the same
+/// session (what the poses cost the map), within loose absolute bounds, and far better than
+/// GNSS-only.
 #[test]
 fn fused_poses_map_close_to_true_poses() {
     if !fuse_available() {
