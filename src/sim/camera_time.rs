@@ -12,7 +12,7 @@
 //! instant, which stands for mid-exposure; its stamp is therefore that instant plus half the
 //! camera's exposure. The exposure is not in the sources for a sunlit vineyard: each camera
 //! draws one in [`EXPOSURE_RANGE_S`] (our assumption: auto exposure in daylight, at most the
-//! D400 stereo default manual exposure of 8.5 ms).
+//! D435 stereo module's default manual exposure of 8500 µs, realsense-ros PR #2612).
 //!
 //! **Which clock.** `global_time = false`: the camera's free-running clock (domain `device`,
 //! as before). `global_time = true` (the box's setting): librealsense's `time_diff_keeper`
