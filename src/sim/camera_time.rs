@@ -164,6 +164,30 @@ mod tests {
     }
 
     #[test]
+    fn the_config_key_sets_the_domain_of_every_camera_stream_and_sample() {
+        use crate::config::{BoxConfig, DeviceKind};
+        use crate::sim::camera::D435Profile;
+        use crate::sim::run::{camera_stream_topics, frameset_samples, plan_device};
+        use std::sync::Arc;
+        let profile = D435Profile::small();
+        let mut cfg = BoxConfig::simulated();
+        for global in [true, false] {
+            let want = if global { TimeDomain::Host } else { TimeDomain::Device };
+            for d in cfg.devices.iter_mut().filter(|d| d.kind == DeviceKind::SimD435) {
+                d.d435 = Some(sensorbox_realsense::D435Settings { global_time: Some(global), ..Default::default() });
+                let plan = plan_device(d, &profile).unwrap();
+                assert!(plan.streams.iter().all(|(_, i)| i.time_domain == want), "{}: {:?}", d.name, plan.streams);
+                assert_eq!(plan.info.details["global_time"], global.to_string());
+                let ts = CameraTimestamps::new(&Rng::new(1), clock(), d.sim_global_time(), 0);
+                let image: Arc<[u8]> = Arc::from(vec![0u8; 4]);
+                let samples = frameset_samples(&camera_stream_topics(&d.name, &profile), std::array::from_fn(|_| (true, 0.001, image.clone())), &ts, 1.0, 0, crate::sample::HostTime { mono_ns: 0, real_ns: 0 });
+                assert_eq!(samples.len(), 8);
+                assert!(samples.iter().all(|s| s.device_time.domain == want && s.device_time == ts.device_time(1.001)));
+            }
+        }
+    }
+
+    #[test]
     fn the_wander_has_the_stated_spread() {
         let g = GlobalTimeError::random(&mut Rng::new(9));
         let knots: Vec<f64> = (0..4000).map(|k| g.at(k as f64) - g.offset_s).collect();
