@@ -187,6 +187,28 @@ pub enum SimProfile {
     /// 424x240 at 15 fps: quick runs.
     #[default]
     Small,
+    /// 848x480 at 6 fps (a D435 mode): the full profile's optics and depth noise at a fifth of
+    /// its frame rate, so that map-quality runs on the box's resolution stay affordable.
+    Full6,
+}
+
+impl SimProfile {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            SimProfile::Full => "full",
+            SimProfile::Small => "small",
+            SimProfile::Full6 => "full6",
+        }
+    }
+
+    /// Frames per second of the simulated D435s.
+    pub fn fps(self) -> u32 {
+        match self {
+            SimProfile::Full => 30,
+            SimProfile::Small => 15,
+            SimProfile::Full6 => 6,
+        }
+    }
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -232,7 +254,7 @@ impl DeviceKind {
         match self {
             // Real cameras add one metadata sample per image.
             DeviceKind::D435 => camera(90.0) * 1.5,
-            DeviceKind::SimD435 => camera(match profile { SimProfile::Full => 30.0, SimProfile::Small => 15.0 }),
+            DeviceKind::SimD435 => camera(profile.fps() as f64),
             DeviceKind::T265 | DeviceKind::SimT265 => 200.0 + 2.0 * 30.0,
             // MTData2 at 400 Hz plus high-rate outputs and raw reads.
             DeviceKind::Mti300 | DeviceKind::SimMti300 => 2000.0,

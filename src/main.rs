@@ -560,7 +560,7 @@ fn demo(out: PathBuf, duration: f64, profile: SimProfile, seed: u64) -> Result<E
     let out = out.canonicalize()?;
     let socket = out.join("demo.sock");
     let mut cfg_text = sensorbox::config::SIM_CONFIG.to_string();
-    cfg_text = cfg_text.replace("profile = \"small\"", &format!("profile = \"{}\"", match profile { SimProfile::Full => "full", SimProfile::Small => "small" }));
+    cfg_text = cfg_text.replace("profile = \"small\"", &format!("profile = \"{}\"", profile.as_str()));
     cfg_text = cfg_text.replace("seed = 1\n", &format!("seed = {seed}\n"));
     let cfg_path = out.join("demo-config.toml");
     std::fs::write(&cfg_path, cfg_text)?;

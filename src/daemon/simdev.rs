@@ -16,7 +16,7 @@ use std::sync::{Arc, Condvar, Mutex};
 use std::time::Duration;
 
 use super::device::{DeviceDescription, DeviceError, Producer};
-use crate::config::{DeviceConfig, DeviceKind, SimProfile};
+use crate::config::{DeviceConfig, DeviceKind};
 use crate::geom::Pose;
 use crate::sample::*;
 use crate::sim::camera::{D435Profile, D435Sim};
@@ -48,10 +48,7 @@ fn lap_seconds(world: &SimWorld) -> f64 {
 }
 
 pub fn profile(world: &SimWorld) -> D435Profile {
-    match world.config.profile {
-        SimProfile::Full => D435Profile::full(),
-        SimProfile::Small => D435Profile::small(),
-    }
+    D435Profile::of(world.config.profile)
 }
 
 pub fn describe(cfg: &DeviceConfig, world: &SimWorld) -> Result<DeviceDescription, DeviceError> {

@@ -130,6 +130,16 @@ impl D435Profile {
         D435Profile { depth_width: 424, depth_height: 240, color_width: 424, color_height: 240, fps: 15 }
     }
 
+    /// The cameras of a simulated box's profile.
+    pub fn of(profile: crate::config::SimProfile) -> Self {
+        use crate::config::SimProfile;
+        let base = match profile {
+            SimProfile::Full | SimProfile::Full6 => Self::full(),
+            SimProfile::Small => Self::small(),
+        };
+        D435Profile { fps: profile.fps(), ..base }
+    }
+
     /// Depth / IR intrinsics. Source: `rs-enumerate-devices -c` dumps of D435 units posted in
     /// realsense-ros issue #2788 and librealsense issue #3474: the 16:9 depth modes all share
     /// fx = fy ≈ 424.2 px at 848 wide (848x100: fx 424.23, ppx 423.43; 424x240: fx 211.4-212.1),

@@ -21,7 +21,7 @@ use super::scene::Vineyard;
 use super::sensors::{self, DeviceClock, SimMeasurement};
 use super::serial;
 use super::trajectory::{Trajectory, TrajectoryParams};
-use crate::config::{BoxConfig, DeviceConfig, DeviceKind, SimProfile};
+use crate::config::{BoxConfig, DeviceConfig, DeviceKind};
 use crate::geom::{Pose, Quat};
 use crate::sample::*;
 use crate::session::manifest::{DeviceInfo, Manifest, StreamInfo};
@@ -414,10 +414,7 @@ pub fn run(opts: &SimOptions) -> Result<SimOutcome, SimError> {
     };
     let traj = Arc::new(Trajectory::generate(&layout, &params, duration));
     let duration = traj.duration();
-    let profile = match sim.profile {
-        SimProfile::Full => D435Profile::full(),
-        SimProfile::Small => D435Profile::small(),
-    };
+    let profile = D435Profile::of(sim.profile);
     info!(seed = sim.seed, duration_s = duration, loop_m = traj.loop_length, profile = profile_name(&profile), "simulating the vineyard loop");
     let scene = Arc::new(Vineyard::new(&layout, &mut root.fork("scene")));
 
