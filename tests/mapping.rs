@@ -62,6 +62,13 @@ fn python() -> Option<PathBuf> {
 
 /// Distances from the map's points to the true surfaces: (mean, 95th percentile, count).
 fn quality(map_dir: &Path, seed: u64) -> (f64, f64, usize) {
+    // Every 7th point: plenty for the statistics, and the distance queries stay fast.
+    quality_every(map_dir, seed, 7)
+}
+
+/// [`quality`] on every `step`-th point (points far from every surface, as a GNSS-only map
+/// through an outage has, are slow to query).
+fn quality_every(map_dir: &Path, seed: u64, step: usize) -> (f64, f64, usize) {
     let root = Rng::new(seed);
     let layout = VineyardLayout::paper_block(&mut root.fork("layout"));
     let scene = Vineyard::new(&layout, &mut root.fork("scene"));
@@ -69,11 +76,10 @@ fn quality(map_dir: &Path, seed: u64) -> (f64, f64, usize) {
     let cloud = read_ply(&map_dir.join("map.ply")).unwrap();
     let map_w = cloud.origin.expect("map.ply names its ENU origin");
     let same = (map_w.lat_deg - sim_w.lat_deg).abs() < 1e-12 && (map_w.lon_deg - sim_w.lon_deg).abs() < 1e-12 && (map_w.height_m - sim_w.height_m).abs() < 1e-9;
-    // Every 7th point: plenty for the statistics, and the distance queries stay fast.
     let mut d: Vec<f64> = cloud
         .positions
         .iter()
-        .step_by(7)
+        .step_by(step)
         .map(|p| {
             let p = Vec3::new(p[0] as f64, p[1] as f64, p[2] as f64);
             let q = if same {
@@ -176,19 +182,15 @@ fn fuse_available() -> bool {
     Command::new(BIN).args(["fuse", "--help"]).output().is_ok_and(|o| o.status.success())
 }
 
-/// The goal with fused poses is mean <= 2 cm and p95 <= 5 cm. On the small camera
-/// profile CI can afford (half the full profile's focal length, so twice its depth noise at a
-/// given range) the map with *true* poses already sits at about 1.8 / 4.5 cm, and fused poses
-/// give 2.06 / 5.18 cm on this session (seed 23, 14 s): the absolute goal is not shown here.
-/// Camera timing is not what is missing: the cameras stamp with librealsense global time as on
-/// the box (docs/time-model.md), and their own clocks' 15 ms bias gave 2.05 / 5.15 cm. The rest
-/// is the fused position (replaced by the truth: 1.83 / 4.56 cm), mostly its height (1.2 cm mean
-/// error, the RTK vertical noise averaged over the fixed spans; true height alone: 1.90 / 4.66).
-/// What this test holds the fusion to: its map is close to the true-pose map of the same
-/// session (what the poses cost the map), within loose absolute bounds, and far better than
-/// GNSS-only.
+/// The goals with fused poses: mean <= 2 cm and p95 <= 5 cm from the true surfaces,
+/// on the box's camera resolution (profile `full6`: 848x480, the full profile's optics and depth
+/// noise, at 6 fps so that CI can render 30 s of it), seed 23, the start of the loop with the RTK
+/// outage at 30 % of the run. The same session mapped with GNSS-only poses through the outage
+/// shows what the fusion buys, and with true poses the floor the depth noise sets. (On the small
+/// profile, half the focal length and twice the depth noise, the true-pose map alone is at 1.8 /
+/// 4.5 cm and fused poses give 2.06 / 5.18 cm: docs/mapping.md.)
 #[test]
-fn fused_poses_map_close_to_true_poses() {
+fn fused_poses_map_meets_the_quality_goals() {
     if !fuse_available() {
         if ci() {
             panic!("`sensorbox fuse` is not in this build: the fused-pose quality goals cannot be checked");
@@ -199,23 +201,26 @@ fn fused_poses_map_close_to_true_poses() {
     // A session of its own: fuse writes eif.mcap into it.
     let tmp = tempfile::tempdir().unwrap();
     let mut config = BoxConfig::simulated();
-    config.sim.profile = SimProfile::Small;
+    config.sim.profile = SimProfile::Full6;
     config.sim.seed = 23;
-    let sim = run(&SimOptions { out_root: tmp.path().into(), name: "fused".into(), duration: Some(14.0), config }).unwrap();
-    let o = sensorbox(&["fuse", sim.session_dir.to_str().unwrap()]);
+    let sim = run(&SimOptions { out_root: tmp.path().into(), name: "fused".into(), duration: Some(30.0), config }).unwrap();
+    let session = sim.session_dir.to_str().unwrap();
+    let o = sensorbox(&["fuse", session]);
     assert!(o.status.success(), "fuse: {}", String::from_utf8_lossy(&o.stderr));
-    let out = tmp.path().join("map");
-    let o = sensorbox(&["map", sim.session_dir.to_str().unwrap(), "--out", out.to_str().unwrap()]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let (mean, p95, n) = quality(&out, 23);
-    eprintln!("fused poses: mean {mean:.4} m, p95 {p95:.4} m over {n} points");
-    let truth_out = tmp.path().join("map-truth");
-    let o = sensorbox(&["map", sim.session_dir.to_str().unwrap(), "--out", truth_out.to_str().unwrap(), "--poses", "ground-truth"]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let (t_mean, t_p95, _) = quality(&truth_out, 23);
-    eprintln!("true poses, same session: mean {t_mean:.4} m, p95 {t_p95:.4} m");
-    assert!(mean <= 1.25 * t_mean && p95 <= 1.25 * t_p95, "fused-pose map {mean}/{p95} m against true-pose map {t_mean}/{t_p95} m");
-    assert!(mean <= 0.025 && p95 <= 0.06, "mean {mean} p95 {p95}");
+    let mut figures = Vec::new();
+    for poses in ["eif", "ground-truth", "rtk"] {
+        let out = tmp.path().join(format!("map-{poses}"));
+        let o = sensorbox(&["map", session, "--out", out.to_str().unwrap(), "--poses", poses]);
+        assert!(o.status.success(), "{poses}: {}", String::from_utf8_lossy(&o.stderr));
+        let (mean, p95, n) = quality_every(&out, 23, if poses == "rtk" { 97 } else { 7 });
+        eprintln!("{poses} poses: mean {mean:.4} m, p95 {p95:.4} m over {n} points");
+        figures.push((mean, p95));
+        std::fs::remove_dir_all(&out).unwrap();
+    }
+    let [(mean, p95), (t_mean, t_p95), (r_mean, r_p95)] = figures[..] else { unreachable!() };
+    assert!(mean <= 0.02 && p95 <= 0.05, "fused poses: mean {mean} p95 {p95} (true poses {t_mean}/{t_p95})");
+    assert!(t_mean <= mean && t_p95 <= p95, "true poses should be the floor: {t_mean}/{t_p95} vs {mean}/{p95}");
+    assert!(r_p95 > 2.0 * p95 && r_mean > mean, "GNSS-only through the outage {r_mean}/{r_p95} should be far worse than fused {mean}/{p95}");
 }
 
 /// The out-of-core path: a memory target that leaves the grid ~20 MB makes it spill several
