@@ -5,16 +5,13 @@
 use std::io::{Read, Write};
 use std::os::unix::net::UnixStream;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output};
+use std::process::{Child, Output};
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
-fn bin() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_sensorbox"));
-    c.env("RUST_LOG", "warn");
-    c
-}
+mod common;
+use common::bin;
 
 struct TestDaemon {
     child: Child,

@@ -3,21 +3,12 @@
 //! `plyfile`) opens the point clouds; bad input gets clear errors.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Command;
 
 use serde_json::Value;
 
-fn bin() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_sensorbox"));
-    c.env("RUST_LOG", "warn");
-    c
-}
-
-fn run_ok(cmd: &mut Command) -> Output {
-    let out = cmd.output().expect("run sensorbox");
-    assert!(out.status.success(), "{:?} failed: {}\n{}", cmd, String::from_utf8_lossy(&out.stderr), String::from_utf8_lossy(&out.stdout));
-    out
-}
+mod common;
+use common::{bin, run_ok, session_path};
 
 fn run_err(cmd: &mut Command) -> String {
     let out = cmd.output().expect("run sensorbox");
@@ -27,8 +18,7 @@ fn run_err(cmd: &mut Command) -> String {
 
 fn simulate(root: &Path) -> PathBuf {
     let out = run_ok(bin().args(["sim", "--duration", "3", "--seed", "2", "--profile", "small", "--out"]).arg(root));
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    PathBuf::from(stdout.lines().find_map(|l| l.strip_prefix("session: ")).expect("session path printed").trim())
+    session_path(&out)
 }
 
 /// `plyfile` is part of the test environment (`tests/run-all.sh` installs it into

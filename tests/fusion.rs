@@ -18,6 +18,9 @@ use sensorbox::session::ros2::{decode, encode, Qos};
 use sensorbox::session::writer::{DeviceWriter, StreamDef, WriterOptions};
 use sensorbox::sim::run::{run, SimOptions};
 
+mod common;
+use common::{bin, python_readers_available};
+
 fn fixture() -> String {
     std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/sim-no-cameras.toml")).unwrap()
 }
@@ -40,24 +43,6 @@ fn simulate(root: &Path, text: &str, seed: u64, duration: Option<f64>) -> PathBu
     config.sim.seed = seed;
     let out = run(&SimOptions { out_root: root.into(), name: format!("fusion{seed}"), duration, config }).unwrap();
     out.session_dir
-}
-
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_sensorbox"))
-}
-
-/// Python readers are part of the test environment (`tests/run-all.sh` installs them).
-fn python_readers_available() -> bool {
-    let ok = Command::new("python3")
-        .args(["-c", "import mcap, mcap_ros2.decoder, rosbags.highlevel"])
-        .output()
-        .map(|o| o.status.success())
-        .unwrap_or(false);
-    if !ok {
-        assert!(std::env::var_os("CI").is_none(), "python3 with mcap, mcap-ros2-support and rosbags is required under CI");
-        eprintln!("SKIPPING the Python reader check: pip install mcap mcap-ros2-support rosbags");
-    }
-    ok
 }
 
 fn ape(c: &fusion::Computed, source: &str) -> f64 {

@@ -16,11 +16,10 @@ use sensorbox::sim::rng::Rng;
 use sensorbox::sim::run::{run, SimOptions};
 use sensorbox::sim::scene::Vineyard;
 
-const BIN: &str = env!("CARGO_BIN_EXE_sensorbox");
+mod common;
+use common::ci;
 
-fn ci() -> bool {
-    std::env::var("CI").is_ok_and(|v| !v.is_empty() && v != "0" && v != "false")
-}
+const BIN: &str = env!("CARGO_BIN_EXE_sensorbox");
 
 struct Session {
     _tmp: tempfile::TempDir,

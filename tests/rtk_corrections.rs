@@ -25,6 +25,9 @@ use sensorbox_ublox::ubx::{CarrierSolution, FixType};
 use serde_json::Value;
 use serialport::{SerialPort, TTYPort};
 
+mod common;
+use common::{bin, free_port};
+
 const CAPTURE: &str = "/work/shared/data/gnss/zed-f9t-base.rtcm3";
 
 fn have_str2str() -> bool {
@@ -79,10 +82,6 @@ fn spawn_base_feed(frames: Vec<Vec<u8>>, corrupt_at: usize, corrupted: Arc<Mutex
         }
     });
     port
-}
-
-fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
 
 fn start_caster(feed: u16, caster: u16) -> Child {
@@ -316,12 +315,6 @@ fn ntrip_v1_corrections_through_the_producer() {
 // The simulated box: the real daemon binary, the simulated ZED-F9P with its simulated base
 // station radio (config/sim.toml's `serial = { port = "pty" }`), through `sensorbox ctl`.
 // ---------------------------------------------------------------------------------------------
-
-fn bin() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_sensorbox"));
-    c.env("RUST_LOG", "warn");
-    c
-}
 
 struct Daemon(Child);
 

@@ -3,29 +3,14 @@
 //! SIGKILL loses at most about a second of each stream after `recover`; bad input gets clear
 //! errors.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::path::Path;
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
-fn bin() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_sensorbox"));
-    c.env("RUST_LOG", "warn");
-    c
-}
-
-fn run_ok(cmd: &mut Command) -> Output {
-    let out = cmd.output().expect("run sensorbox");
-    assert!(out.status.success(), "{:?} failed: {}\n{}", cmd, String::from_utf8_lossy(&out.stderr), String::from_utf8_lossy(&out.stdout));
-    out
-}
-
-fn session_path(out: &Output) -> PathBuf {
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let line = stdout.lines().find_map(|l| l.strip_prefix("session: ")).expect("session path printed");
-    PathBuf::from(line.trim())
-}
+mod common;
+use common::{bin, python_readers_available, run_ok, session_path};
 
 fn info_json(session: &Path) -> Value {
     let out = run_ok(bin().args(["info", "--json"]).arg(session));
@@ -34,21 +19,6 @@ fn info_json(session: &Path) -> Value {
 
 fn stream<'a>(info: &'a Value, topic: &str) -> &'a Value {
     info["streams"].as_array().unwrap().iter().find(|s| s["topic"] == topic).unwrap_or_else(|| panic!("no stream {topic}"))
-}
-
-/// Python readers are part of the test environment (`tests/run-all.sh` installs them). When
-/// they are missing the check cannot run: fail under CI, skip loudly elsewhere.
-fn python_readers_available() -> bool {
-    let ok = Command::new("python3")
-        .args(["-c", "import mcap, mcap_ros2.decoder, rosbags.highlevel"])
-        .output()
-        .map(|o| o.status.success())
-        .unwrap_or(false);
-    if !ok {
-        assert!(std::env::var_os("CI").is_none(), "python3 with mcap, mcap-ros2-support and rosbags is required under CI");
-        eprintln!("SKIPPING the Python reader check: pip install mcap mcap-ros2-support rosbags");
-    }
-    ok
 }
 
 #[test]

@@ -1,0 +1,53 @@
+//! What the end-to-end test files share (`mod common;`): the binary, running it, and the test
+//! environment's tools (which `tests/run-all.sh` installs; under CI a missing one fails).
+// Each test binary uses a different part of this module.
+#![allow(dead_code)]
+
+use std::net::TcpListener;
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+/// The `sensorbox` binary of this build, logging warnings only.
+pub fn bin() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_sensorbox"));
+    c.env("RUST_LOG", "warn");
+    c
+}
+
+/// Running under CI (`CI` set, not empty, 0 or false): missing tools fail instead of skipping.
+pub fn ci() -> bool {
+    std::env::var("CI").is_ok_and(|v| !v.is_empty() && v != "0" && v != "false")
+}
+
+/// Runs `cmd`, which must succeed; its output.
+pub fn run_ok(cmd: &mut Command) -> Output {
+    let out = cmd.output().expect("run sensorbox");
+    assert!(out.status.success(), "{:?} failed: {}\n{}", cmd, String::from_utf8_lossy(&out.stderr), String::from_utf8_lossy(&out.stdout));
+    out
+}
+
+/// The session folder named by the `session: PATH` line `sensorbox sim` and `demo` print.
+pub fn session_path(out: &Output) -> PathBuf {
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let line = stdout.lines().find_map(|l| l.strip_prefix("session: ")).expect("session path printed");
+    PathBuf::from(line.trim())
+}
+
+/// python3 with the independent ROS 2 MCAP readers (mcap, mcap-ros2-support, rosbags).
+pub fn python_readers_available() -> bool {
+    let ok = Command::new("python3")
+        .args(["-c", "import mcap, mcap_ros2.decoder, rosbags.highlevel"])
+        .output()
+        .map(|o| o.status.success())
+        .unwrap_or(false);
+    if !ok {
+        assert!(std::env::var_os("CI").is_none(), "python3 with mcap, mcap-ros2-support and rosbags is required under CI");
+        eprintln!("SKIPPING the Python reader check: pip install mcap mcap-ros2-support rosbags");
+    }
+    ok
+}
+
+/// A TCP port free on the loopback now.
+pub fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
