@@ -12,6 +12,8 @@ use sensorbox::geom::{Pose, Quat, Vec3};
 use sensorbox::mapping::deproject::{deproject_frame, Affine, DepthFilter, RayTable};
 use sensorbox::mapping::kdtree::KdTree;
 use sensorbox::mapping::mesh::{ball_pivoting, mean_spacing, normals, poisson_disk};
+use sensorbox::mapping::cloud::MapPoint;
+use sensorbox::mapping::io::PcdWriter;
 use sensorbox::mapping::voxel::VoxelGrid;
 use sensorbox::reader::camera::CameraModel;
 use sensorbox::session::manifest::Intrinsics;
@@ -78,15 +80,13 @@ fn colours(n: usize) -> Vec<[u8; 3]> {
     (0..n).map(|i| [(i % 251) as u8, (i % 241) as u8, (i % 239) as u8]).collect()
 }
 
+/// The cloud as PCL reads it, through the map's own PCD writer.
 fn write_pcd(path: &std::path::Path, pts: &[[f32; 3]], rgb: &[[u8; 3]]) {
-    let mut w = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
-    write!(w, "# .PCD v0.7\nVERSION 0.7\nFIELDS x y z rgb\nSIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA binary\n", n = pts.len()).unwrap();
+    let mut w = PcdWriter::create(path, pts.len() as u64).unwrap();
     for (p, c) in pts.iter().zip(rgb) {
-        for v in p {
-            w.write_all(&v.to_le_bytes()).unwrap();
-        }
-        w.write_all(&(((c[0] as u32) << 16) | ((c[1] as u32) << 8) | c[2] as u32).to_le_bytes()).unwrap();
+        w.push(&MapPoint { position: *p, rgb: *c, grvi: 0.0, height: 0.0 }).unwrap();
     }
+    w.finish().unwrap();
 }
 
 fn write_f32(path: &std::path::Path, pts: &[[f32; 3]]) {

@@ -12,12 +12,15 @@ use std::path::{Path, PathBuf};
 
 use sensorbox::devices::realsense::import_bags;
 use sensorbox::geom::{Quat, Vec3};
-use sensorbox::session::inspect::{self, ChannelInfo, ScanVisitor, Stop};
+use sensorbox::session::inspect;
 use sensorbox::session::manifest::Manifest;
 use sensorbox::session::ros2::cdr::CdrReader;
 use sensorbox::session::ros2::decode as cdr;
 use sensorbox_realsense::sdk::{self, shim};
 use serde_json::Value;
+
+mod common;
+use common::Collect;
 
 fn make_bags(args: &[&str]) -> Option<(tempfile::TempDir, Value)> {
     let python = Path::new(env!("CARGO_MANIFEST_DIR")).join("target/test-venv/bin/python3");
@@ -34,15 +37,6 @@ fn make_bags(args: &[&str]) -> Option<(tempfile::TempDir, Value)> {
     Some((dir, truth))
 }
 
-#[derive(Default)]
-struct Collect(BTreeMap<String, Vec<(u32, u64, Vec<u8>)>>);
-
-impl ScanVisitor for Collect {
-    fn message(&mut self, c: &ChannelInfo, h: &mcap::records::MessageHeader, data: &[u8]) -> Result<(), Stop> {
-        self.0.entry(c.topic.clone()).or_default().push((h.sequence, h.log_time, data.to_vec()));
-        Ok(())
-    }
-}
 
 fn pixels(truth: &Value, stream: &str, n: u64, values: usize) -> Vec<u8> {
     let p = &truth["pattern"][stream];

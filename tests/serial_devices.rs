@@ -13,27 +13,20 @@ use sensorbox::config::{BoxConfig, DeviceConfig, DeviceKind};
 use sensorbox::daemon::device::Producer;
 use sensorbox::decode::{decode_to, DecodeArgs, DecodeDevice};
 use sensorbox::sample::{HostTime, Payload, TimeDomain};
-use sensorbox::session::inspect::{self, ChannelInfo, ScanVisitor, Stop};
+use sensorbox::session::inspect;
 use sensorbox::session::manifest::Manifest;
 use sensorbox::session::ros2::decode as cdr;
 use sensorbox::sim::serial::{self, EmulatedMti300, EmulatedZedF9p, ImuTable};
 use sensorbox::sim::world::SimWorld;
 use serde_json::Value;
 
+mod common;
+use common::Collect;
+
 fn device(kind: DeviceKind) -> DeviceConfig {
     BoxConfig::simulated().devices.into_iter().find(|d| d.kind == kind).expect("device in the built-in sim config")
 }
 
-/// (topic -> [(sequence, log_time, data)]) of every message of a session.
-#[derive(Default)]
-struct Collect(BTreeMap<String, Vec<(u32, u64, Vec<u8>)>>);
-
-impl ScanVisitor for Collect {
-    fn message(&mut self, c: &ChannelInfo, h: &mcap::records::MessageHeader, data: &[u8]) -> Result<(), Stop> {
-        self.0.entry(c.topic.clone()).or_default().push((h.sequence, h.log_time, data.to_vec()));
-        Ok(())
-    }
-}
 
 fn read_session(dir: &Path) -> Collect {
     let mut c = Collect::default();

@@ -1,17 +1,7 @@
-//! The merged map: voxel centroids in `w` (ENU, metres from the origin) with colour and the
-//! scalar fields of Fig. 15: GRVI and height above ground.
+//! The merged map's points: voxel centroids in `w` (ENU, metres from the origin) with colour
+//! and the scalar fields of Fig. 15: GRVI and height above ground (streamed ground estimate).
 
 use super::voxel::Voxel;
-
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct MapCloud {
-    pub positions: Vec<[f32; 3]>,
-    pub rgb: Vec<[u8; 3]>,
-    /// Green-Red Vegetation Index (G-R)/(G+R) of the voxel's mean colour, 0 when G+R = 0.
-    pub grvi: Vec<f32>,
-    /// Height above the ground estimate, metres.
-    pub height: Vec<f32>,
-}
 
 /// Ground estimate: per `GROUND_CELL_M` cell the `GROUND_PERCENTILE` of z, then the lowest of
 /// those within `GROUND_WINDOW_CELLS` cells around (under a canopy the cameras may see no
@@ -34,7 +24,8 @@ pub fn grvi(rgb: [u8; 3]) -> f32 {
     }
 }
 
-/// One map point as the output stage writes it.
+/// One map point as the output stage writes it. GRVI: Green-Red Vegetation Index
+/// (G-R)/(G+R) of the voxel's mean colour, 0 when G+R = 0; height above the ground, metres.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MapPoint {
     pub position: [f32; 3],
@@ -49,46 +40,6 @@ pub fn voxel_position_f32(v: &Voxel, size: f64) -> [f32; 3] {
     [0, 1, 2].map(|k| f32_in_voxel(v.position[k], v.index[k], size))
 }
 
-impl MapCloud {
-    /// Point `i` with its fields.
-    pub fn point(&self, i: usize) -> MapPoint {
-        MapPoint { position: self.positions[i], rgb: self.rgb[i], grvi: self.grvi[i], height: self.height[i] }
-    }
-
-    pub fn len(&self) -> usize {
-        self.positions.len()
-    }
-    pub fn is_empty(&self) -> bool {
-        self.positions.is_empty()
-    }
-
-    /// The cloud of a voxel grid of `size` metres. Each centroid is rounded to f32 inside its
-    /// own voxel (as a reader computes `floor(x / size)`), so no two points share a voxel.
-    pub fn from_voxels(voxels: &[Voxel], size: f64) -> MapCloud {
-        let positions: Vec<[f32; 3]> = voxels.iter().map(|v| voxel_position_f32(v, size)).collect();
-        let rgb: Vec<[u8; 3]> = voxels.iter().map(|v| v.rgb).collect();
-        let grvi = rgb.iter().map(|c| grvi(*c)).collect();
-        let height = height_above_ground(&positions);
-        MapCloud { positions, rgb, grvi, height }
-    }
-
-    /// Axis-aligned bounds (min, max); zeros when empty.
-    pub fn bounds(&self) -> ([f32; 3], [f32; 3]) {
-        if self.positions.is_empty() {
-            return ([0.0; 3], [0.0; 3]);
-        }
-        let mut lo = [f32::INFINITY; 3];
-        let mut hi = [f32::NEG_INFINITY; 3];
-        for p in &self.positions {
-            for k in 0..3 {
-                lo[k] = lo[k].min(p[k]);
-                hi[k] = hi[k].max(p[k]);
-            }
-        }
-        (lo, hi)
-    }
-}
-
 fn f32_in_voxel(x: f64, index: i64, size: f64) -> f32 {
     let mut f = x as f32;
     for _ in 0..64 {
@@ -99,16 +50,6 @@ fn f32_in_voxel(x: f64, index: i64, size: f64) -> f32 {
         f = if i < index { f.next_up() } else { f.next_down() };
     }
     f
-}
-
-/// Height of each point above the ground estimate (see [`GROUND_CELL_M`]).
-pub fn height_above_ground(positions: &[[f32; 3]]) -> Vec<f32> {
-    let mut est = GroundEstimator::default();
-    for p in positions {
-        est.add(*p);
-    }
-    let ground = est.finish();
-    positions.iter().map(|p| ground.height(*p)).collect()
 }
 
 fn ground_cell(p: [f32; 3]) -> (i64, i64) {
@@ -246,7 +187,12 @@ mod tests {
                 }
             }
         }
-        let h = height_above_ground(&pts);
+        let mut est = GroundEstimator::default();
+        for p in &pts {
+            est.add(*p);
+        }
+        let ground = est.finish();
+        let h: Vec<f32> = pts.iter().map(|p| ground.height(*p)).collect();
         for (p, h) in pts.iter().zip(&h) {
             let want = p[2] - 0.1 * p[0];
             // The window takes the lowest cell around: on a slope that is up to a window lower;

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use crate::geodesy::EnuFrame;
 
-use super::cloud::{MapCloud, MapPoint};
+use super::cloud::MapPoint;
 use super::utm::UtmZone;
 
 #[derive(Debug, thiserror::Error)]
@@ -26,18 +26,10 @@ fn create(path: &Path) -> Result<BufWriter<std::fs::File>, MapIoError> {
     Ok(BufWriter::with_capacity(1 << 20, std::fs::File::create(path).map_err(io(path))?))
 }
 
-/// Binary little-endian PLY: float x y z (metres in `w`, ENU from `origin`), uchar red green
-/// blue, float scalar_GRVI, float scalar_height (CloudCompare turns `scalar_*` into scalar
-/// fields). The origin is in the comments.
-pub fn write_ply(path: &Path, cloud: &MapCloud, origin: &EnuFrame) -> Result<(), MapIoError> {
-    let mut w = PlyWriter::create(path, cloud.len() as u64, origin)?;
-    for i in 0..cloud.len() {
-        w.push(&cloud.point(i))?;
-    }
-    w.finish()
-}
-
-/// [`write_ply`] one point at a time: the count goes in the header, so it is given first.
+/// Binary little-endian PLY, one point at a time: float x y z (metres in `w`, ENU from the
+/// origin), uchar red green blue, float scalar_GRVI, float scalar_height (CloudCompare turns
+/// `scalar_*` into scalar fields); the origin in a comment. The count goes in the header, so it
+/// is given first.
 pub struct PlyWriter {
     w: BufWriter<std::fs::File>,
     path: PathBuf,
@@ -217,23 +209,15 @@ pub fn parse_ply(bytes: &[u8]) -> Result<PlyCloud, String> {
     Ok(PlyCloud { positions, rgb, origin })
 }
 
-/// LAS 1.4, point data record format 7 (x y z as scaled int32, RGB as u16) plus two extra
-/// bytes fields (float GRVI, float height_above_ground). Coordinates are UTM in the zone of
-/// the origin, heights ellipsoidal, 1 mm scale; the CRS is an OGC WKT VLR (global encoding
-/// bit 4), as LAS 1.4 requires for formats 6-10.
-pub fn write_las(path: &Path, cloud: &MapCloud, origin: &EnuFrame) -> Result<UtmZone, MapIoError> {
-    let mut w = LasWriter::create(path, cloud.len() as u64, origin)?;
-    let points: Vec<MapPoint> = (0..cloud.len()).map(|i| cloud.point(i)).collect();
-    w.push_chunk(&points)?;
-    w.finish()
-}
-
 /// Byte offset of the bounds (max x, min x, max y, min y, max z, min z) in a LAS 1.4 header.
 const LAS_BOUNDS_AT: u64 = 179;
 const LAS_SCALE: f64 = 0.001;
 
-/// [`write_las`] in chunks: the count goes in the header first; the bounds, known only at the
-/// end, are written into the header by [`LasWriter::finish`].
+/// LAS 1.4, point data record format 7 (x y z as scaled int32, RGB as u16) plus two extra
+/// bytes fields (float GRVI, float height_above_ground), in chunks. Coordinates are UTM in the
+/// zone of the origin, heights ellipsoidal, 1 mm scale; the CRS is an OGC WKT VLR (global
+/// encoding bit 4), as LAS 1.4 requires for formats 6-10. The count goes in the header first;
+/// the bounds, known only at the end, are written into it by [`LasWriter::finish`].
 pub struct LasWriter {
     w: BufWriter<std::fs::File>,
     path: PathBuf,
@@ -404,16 +388,8 @@ fn today() -> (u16, u16) {
     (doy as u16, y as u16)
 }
 
-/// PCD v0.7, binary: x y z (float, ENU) and rgb packed into a float as PCL's PointXYZRGB.
-pub fn write_pcd(path: &Path, cloud: &MapCloud) -> Result<(), MapIoError> {
-    let mut w = PcdWriter::create(path, cloud.len() as u64)?;
-    for i in 0..cloud.len() {
-        w.push(&cloud.point(i))?;
-    }
-    w.finish()
-}
-
-/// [`write_pcd`] one point at a time.
+/// PCD v0.7, binary, one point at a time: x y z (float, ENU) and rgb packed into a float as
+/// PCL's PointXYZRGB.
 pub struct PcdWriter {
     w: BufWriter<std::fs::File>,
     path: PathBuf,
@@ -450,10 +426,23 @@ impl PcdWriter {
 mod tests {
     use super::*;
 
-    fn cloud() -> MapCloud {
-        let positions = vec![[1.0, 2.0, 3.0], [-1.5, 0.25, 0.0]];
-        let rgb = vec![[10, 200, 30], [255, 0, 0]];
-        MapCloud { grvi: rgb.iter().map(|c| super::super::cloud::grvi(*c)).collect(), height: vec![0.5, 0.0], positions, rgb }
+    fn cloud() -> Vec<MapPoint> {
+        let p = |position, rgb, height| MapPoint { position, rgb, grvi: super::super::cloud::grvi(rgb), height };
+        vec![p([1.0, 2.0, 3.0], [10, 200, 30], 0.5), p([-1.5, 0.25, 0.0], [255, 0, 0], 0.0)]
+    }
+
+    fn write_ply(path: &Path, points: &[MapPoint], origin: &EnuFrame) -> Result<(), MapIoError> {
+        let mut w = PlyWriter::create(path, points.len() as u64, origin)?;
+        for p in points {
+            w.push(p)?;
+        }
+        w.finish()
+    }
+
+    fn write_las(path: &Path, points: &[MapPoint], origin: &EnuFrame) -> Result<UtmZone, MapIoError> {
+        let mut w = LasWriter::create(path, points.len() as u64, origin)?;
+        w.push_chunk(points)?;
+        w.finish()
     }
 
     #[test]
@@ -463,8 +452,8 @@ mod tests {
         let o = EnuFrame::new(40.4545, 17.9085, 80.0);
         write_ply(&p, &cloud(), &o).unwrap();
         let back = read_ply(&p).unwrap();
-        assert_eq!(back.positions, cloud().positions);
-        assert_eq!(back.rgb.unwrap(), cloud().rgb);
+        assert_eq!(back.positions, cloud().iter().map(|p| p.position).collect::<Vec<_>>());
+        assert_eq!(back.rgb.unwrap(), cloud().iter().map(|p| p.rgb).collect::<Vec<_>>());
         let bo = back.origin.unwrap();
         assert!((bo.lat_deg - o.lat_deg).abs() < 1e-9 && (bo.height_m - 80.0).abs() < 1e-9);
     }

@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use super::cloud::{MapCloud, MapPoint};
+use super::cloud::MapPoint;
 use super::io::MapIoError;
 
 /// Longest image side, pixels.
@@ -33,18 +33,6 @@ pub fn jet(t: f32) -> [u8; 3] {
     let t = t.clamp(0.0, 1.0);
     let f = |x: f32| ((1.5 - (4.0 * t - x).abs()).clamp(0.0, 1.0) * 255.0) as u8;
     [f(3.0), f(2.0), f(1.0)]
-}
-
-/// Renders `panel` to a PNG; returns (width, height, metres per pixel). Heights for the
-/// elevation colours span `[0, max_height_m]`.
-pub fn render_top(cloud: &MapCloud, panel: Panel, path: &Path, pixel_m: f64, max_height_m: f32) -> Result<(u32, u32, f64), MapIoError> {
-    let (lo, hi) = cloud.bounds();
-    let mut r = TopRenderer::new(lo, hi, pixel_m, max_height_m);
-    for i in 0..cloud.len() {
-        r.add(&cloud.point(i));
-    }
-    r.write(panel, path)?;
-    Ok((r.w, r.h, r.px))
 }
 
 /// The three top views at once, one point at a time (the map streams past it): per pixel the
@@ -126,14 +114,18 @@ mod tests {
     #[test]
     fn the_highest_point_wins_its_pixel() {
         let dir = tempfile::tempdir().unwrap();
-        let cloud = MapCloud {
-            positions: vec![[0.0, 0.0, 0.0], [0.001, 0.001, 1.0], [1.0, 0.5, 0.0]],
-            rgb: vec![[255, 0, 0], [0, 255, 0], [0, 0, 255]],
-            grvi: vec![-1.0, 1.0, 0.0],
-            height: vec![0.0, 1.0, 0.0],
-        };
+        let points = [
+            MapPoint { position: [0.0, 0.0, 0.0], rgb: [255, 0, 0], grvi: -1.0, height: 0.0 },
+            MapPoint { position: [0.001, 0.001, 1.0], rgb: [0, 255, 0], grvi: 1.0, height: 1.0 },
+            MapPoint { position: [1.0, 0.5, 0.0], rgb: [0, 0, 255], grvi: 0.0, height: 0.0 },
+        ];
         let p = dir.path().join("t.png");
-        let (w, h, _) = render_top(&cloud, Panel::Rgb, &p, 0.01, 2.0).unwrap();
+        let mut r = TopRenderer::new([0.0, 0.0, 0.0], [1.0, 0.5, 1.0], 0.01, 2.0);
+        for q in &points {
+            r.add(q);
+        }
+        r.write(Panel::Rgb, &p).unwrap();
+        let (w, h, _) = r.size();
         assert_eq!((w, h), (101, 51));
         let dec = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&p).unwrap()));
         let mut r = dec.read_info().unwrap();

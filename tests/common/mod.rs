@@ -3,9 +3,12 @@
 // Each test binary uses a different part of this module.
 #![allow(dead_code)]
 
+use std::collections::BTreeMap;
 use std::net::TcpListener;
 use std::path::PathBuf;
 use std::process::{Command, Output};
+
+use sensorbox::session::inspect::{ChannelInfo, ScanVisitor, Stop};
 
 /// The `sensorbox` binary of this build, logging warnings only.
 pub fn bin() -> Command {
@@ -50,4 +53,15 @@ pub fn python_readers_available() -> bool {
 /// A TCP port free on the loopback now.
 pub fn free_port() -> u16 {
     TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+/// (topic -> [(sequence, log_time, data)]) of every message of a session.
+#[derive(Default)]
+pub struct Collect(pub BTreeMap<String, Vec<(u32, u64, Vec<u8>)>>);
+
+impl ScanVisitor for Collect {
+    fn message(&mut self, c: &ChannelInfo, h: &mcap::records::MessageHeader, data: &[u8]) -> Result<(), Stop> {
+        self.0.entry(c.topic.clone()).or_default().push((h.sequence, h.log_time, data.to_vec()));
+        Ok(())
+    }
 }
