@@ -8,7 +8,8 @@ usage: python3 examples/soak.py [--minutes 30] [--profile small] [--exe PATH]   
 Each minute: start at 0 s, split at 20 s, stop at 40 s, idle until 60 s. The hammer sends
 status, sessions and malformed lines as fast as the daemon answers (at nice 19, in this
 process); the viewer does what the console page does (console_bench.Viewer). Resident memory
-(VmRSS) is read every 10 s. At the end, for every session: the manifest finished, every file
+(VmRSS) and the daemon's major page faults (a thread waiting for a page read back from
+disk: a memory-starved host stalls the producers so) are read every 10 s. At the end, for every session: the manifest finished, every file
 finished, no queue drops, each device's source drops equal to its streams' sequence gaps in
 the files, and only the simulated cameras dropping at the source (their configured drops and
 frames not rendered in time), and the serial devices' link counters (packets lost, UBX output
@@ -41,6 +42,12 @@ def hammer(sock, stop, counts):
         except OSError:
             counts["errors"] += 1
         k += 1
+
+
+def major_faults(pid):
+    """The process's major page faults so far (/proc/PID/stat field 12, proc(5))."""
+    with open(f"/proc/{pid}/stat") as f:
+        return int(f.read().rsplit(")", 1)[1].split()[9])
 
 
 def check_session(exe, d):
@@ -104,7 +111,7 @@ def main():
             for at, cmd in [(0, ("start", "--name", f"soak-{minute:02d}")), (20, ("split",)), (40, ("stop",))]:
                 while time.time() < t0 + 60 * minute + at:
                     if int(time.time() - t0) % 10 == 0 and (not rss or time.time() - rss[-1][0] >= 9.5):
-                        rss.append((time.time(), console_bench.proc_kib(p.pid, "VmRSS")))
+                        rss.append((time.time(), console_bench.proc_kib(p.pid, "VmRSS"), major_faults(p.pid)))
                     time.sleep(0.2)
                 r = ctl(*cmd)
                 if r.get("class") != "ACK":
@@ -113,7 +120,7 @@ def main():
                     sessions.append(r["dir"])
         while time.time() < t0 + 60 * a.minutes:
             time.sleep(0.5)
-        rss.append((time.time(), console_bench.proc_kib(p.pid, "VmRSS")))
+        rss.append((time.time(), console_bench.proc_kib(p.pid, "VmRSS"), major_faults(p.pid)))
         status = ctl("status")
     finally:
         stop.set()
@@ -128,7 +135,11 @@ def main():
         if problems:
             bad[d] = problems
     t_start = rss[0][0]
-    after3 = next((kib for t, kib in rss if t - t_start >= 180), rss[-1][1])
+    after3 = next((kib for t, kib, _ in rss if t - t_start >= 180), rss[-1][1])
+    # Major faults per minute of the run, to set beside the minutes whose sessions lost data.
+    faults = {}
+    for (t0_, _, f0), (t1_, _, f1) in zip(rss, rss[1:]):
+        faults[int((t1_ - t_start) // 60)] = faults.get(int((t1_ - t_start) // 60), 0) + f1 - f0
     growth = (rss[-1][1] - after3) / after3
     rendering = {d["name"]: d["rendering"] for d in status["devices"] if d.get("rendering")}
     print(f"soak, profile {a.profile}, {a.minutes} min: {len(sessions)} sessions of {a.minutes}, {total_bytes / 1e9:.2f} GB")
@@ -139,6 +150,8 @@ def main():
         print(f"    minute {f[0]} {f[1]}: {f[2]}")
     print(f"  camera frames dropped at the source (counted sequence gaps): {camera_drops}; cameras' own account since open: {rendering}")
     print(f"  control requests answered by the hammer: {counts['requests']} ({counts['errors']} connection errors); viewer responses {viewer.responses}, errors {viewer.errors}")
+    worst = sorted(faults.items(), key=lambda kv: -kv[1])[:3]
+    print(f"  major page faults of the daemon: {rss[-1][2] - rss[0][2]} in all; most in minutes {', '.join(f'{m} ({n})' for m, n in worst)}")
     print(f"  VmRSS: {rss[0][1] / 1024:.0f} MiB at the start, {after3 / 1024:.0f} MiB after 3 min, {rss[-1][1] / 1024:.0f} MiB at the end: growth {100 * growth:+.1f} % after the first 3 min")
     ok = not bad and not failed_cmds and len(sessions) == a.minutes and growth < 0.05
     print("PASS" if ok else "FAIL")
