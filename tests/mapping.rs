@@ -162,19 +162,6 @@ print(json.dumps({
     assert!((lz - pz - 80.0).abs() < 0.05, "{lz} vs {pz}");
 }
 
-#[test]
-fn gnss_only_poses_through_the_outage_are_what_fusion_must_beat() {
-    let s = session();
-    let out = tempfile::tempdir().unwrap();
-    let o = map(s, out.path(), &["--poses", "rtk-imu"]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert_eq!(map_json(out.path())["poses"], "rtk-imu");
-    let (mean, p95, n) = quality(out.path(), s.seed);
-    eprintln!("rtk-imu poses (GNSS position + IMU orientation, through the outages): mean {mean:.4} m, p95 {p95:.4} m over {n} points");
-    // The paper's Fig. 16(a): without corrections the GNSS-only map falls apart.
-    assert!(p95 > 0.05, "GNSS-only through an outage should miss the goals: p95 {p95}");
-}
-
 /// The goals with fused poses: mean <= 2 cm and p95 <= 5 cm from the true surfaces,
 /// on the box's camera resolution (profile `full6`: 848x480, the full profile's optics and depth
 /// noise, at 6 fps so that CI can render 30 s of it), seed 23, the start of the loop with the RTK

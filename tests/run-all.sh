@@ -55,14 +55,15 @@ trap report_skips EXIT
 # synthetic .bag recordings of tests/realsense.rs (import-bag, every build) are written with it,
 # before the main test run.
 tests/setup-realsense.sh 2.53.1 2.56.5
-# The Foxglove server (feature `foxglove`) is tested in the same build.
-cargo test --workspace --locked --features sensorbox/foxglove "$@"
-
-# RealSense (feature `realsense`): the bag-playback tests through the real SDK on 2.53.1
-# (T265-capable, via the rs2_create_context shim) and the driver crate's on 2.56.5 (the change
-# of PKG_CONFIG_PATH rebuilds realsense-sys and the crates above it against that runtime; the
-# tests assert which runtime they ran on). The runtimes were built above.
 rs() { local d="$PWD/target/realsense-sdk/$1/lib"; shift; env PKG_CONFIG_PATH="$d/pkgconfig" LD_LIBRARY_PATH="$d" "$@"; }
-rs 2.53.1 cargo test --locked -p sensorbox-realsense --features sdk
-rs 2.53.1 cargo test --locked --features realsense --test realsense
+# One build of the whole workspace as the box runs it: the Foxglove server (feature `foxglove`)
+# and the cameras (feature `realsense`, on librealsense 2.53.1, the T265-capable runtime, via the
+# rs2_create_context shim), so that the SDK's bag-playback tests of tests/realsense.rs and of the
+# driver crate run in the same pass (building the workspace a second time for them took a
+# tenth of CI's time). The default build (no SDK: what `cargo run --release -- demo` builds)
+# differs only where a d435/t265 device is "not in this build"; this command does not build it.
+rs 2.53.1 cargo test --workspace --locked --features sensorbox/foxglove,sensorbox/realsense "$@"
+
+# The driver crate again on 2.56.5, the newest runtime (the change of PKG_CONFIG_PATH rebuilds
+# realsense-sys and the crate against it; the tests assert which runtime they ran on).
 rs 2.56.5 cargo test --locked -p sensorbox-realsense --features sdk
