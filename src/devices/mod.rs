@@ -98,18 +98,16 @@ pub fn mount_frames(cfg: &DeviceConfig) -> Vec<StaticTransform> {
     vec![StaticTransform { parent: crate::session::topics::BOX_FRAME.into(), child: link_frame(cfg), pose: cfg.mount.pose() }]
 }
 
-/// A stream definition with its manifest entry.
+/// A stream definition with its manifest entry (reliable QoS).
 pub fn stream(topic: &str, ros_type: &str, device: &str, frame: &str, rate_hz: f64, domain: TimeDomain) -> (StreamDef, StreamInfo) {
+    stream_with_qos(topic, ros_type, Qos::Reliable, device, frame, rate_hz, domain)
+}
+
+/// [`stream`] with its QoS (camera images are `SensorData`: best effort, as realsense-ros).
+pub fn stream_with_qos(topic: &str, ros_type: &str, qos: Qos, device: &str, frame: &str, rate_hz: f64, domain: TimeDomain) -> (StreamDef, StreamInfo) {
     (
-        StreamDef::new(topic, ros_type, Qos::Reliable),
-        StreamInfo {
-            device: device.into(),
-            ros_type: ros_type.into(),
-            frame_id: frame.into(),
-            nominal_rate_hz: rate_hz,
-            time_domain: domain,
-            messages: 0,
-        },
+        StreamDef::new(topic, ros_type, qos),
+        StreamInfo { device: device.into(), ros_type: ros_type.into(), frame_id: frame.into(), nominal_rate_hz: rate_hz, time_domain: domain, messages: 0 },
     )
 }
 

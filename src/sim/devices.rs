@@ -16,7 +16,7 @@
 //! - offline: each device on its own virtual clock (`clock::VirtualClock`), one pass over the
 //!   trajectory, each frame rendered at its own instant.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::HashMap;
 use std::sync::Arc;
 
 use super::camera::{self, D435Profile, D435Sim};
@@ -31,13 +31,12 @@ use super::world::{SimWorld, GNSS_RATE, IMU_RATE, MAG_RATE, T265_RATE, TRUTH_RAT
 use crate::config::{DeviceConfig, DeviceKind};
 use crate::devices::camera_streams::depth_optical_in_link;
 use crate::session::topics::{self, camera_topics, optical_frame, CAMERA_STREAMS};
-use crate::devices::{wall_clock, Clock, DeviceDescription, DeviceError, DeviceFamily, Producer};
+use crate::devices::{stream_with_qos, wall_clock, Clock, DeviceDescription, DeviceError, DeviceFamily, Producer};
 use crate::geom::Pose;
 use crate::sample::*;
-use crate::session::manifest::{DeviceInfo, StreamInfo};
+use crate::session::manifest::DeviceInfo;
 use crate::session::ros2::encode::{StaticTransform, RAW_BYTES_TYPE};
 use crate::session::ros2::Qos;
-use crate::session::writer::StreamDef;
 use crate::timesync::StampEstimator;
 
 /// How the simulated devices keep time (module docs).
@@ -145,28 +144,9 @@ pub(crate) fn stream_pose_in_link(stream: &str) -> Pose {
     }
 }
 
-fn stream(topic: &str, ty: &str, qos: Qos, device: &str, frame: &str, rate: f64, domain: TimeDomain) -> (StreamDef, StreamInfo) {
-    (
-        StreamDef::new(topic, ty, qos),
-        StreamInfo { device: device.into(), ros_type: ty.into(), frame_id: frame.into(), nominal_rate_hz: rate, time_domain: domain, messages: 0 },
-    )
-}
-
+/// The real devices' manifest entry, but for the firmware: the simulator's version.
 fn base_info(d: &DeviceConfig, model: &str) -> DeviceInfo {
-    DeviceInfo {
-        kind: d.kind.as_str().into(),
-        model: model.into(),
-        serial: d.serial.clone().unwrap_or_default(),
-        firmware: format!("sensorbox-sim {}", env!("CARGO_PKG_VERSION")),
-        files: Vec::new(),
-        extrinsics: d.mount.pose(),
-        intrinsics: BTreeMap::new(),
-        depth_scale: None,
-        details: BTreeMap::new(),
-        drops_source: 0,
-        drops_queue: 0,
-        link: None,
-    }
+    DeviceInfo { firmware: format!("sensorbox-sim {}", env!("CARGO_PKG_VERSION")), ..crate::devices::base_info(d, model) }
 }
 
 /// What a simulated device will write, before it is open. The serial kinds' entry is replaced
@@ -188,8 +168,8 @@ pub fn describe(d: &DeviceConfig, profile: &D435Profile) -> Result<DeviceDescrip
                 let frame = optical_frame(name, s);
                 frames.push(StaticTransform { parent: link.clone(), child: frame.clone(), pose: stream_pose_in_link(s) });
                 let (image, cinfo) = camera_topics(name, s);
-                streams.push(stream(&image, "sensor_msgs/msg/Image", Qos::SensorData, name, &frame, fps, domain));
-                streams.push(stream(&cinfo, "sensor_msgs/msg/CameraInfo", Qos::SensorData, name, &frame, fps, domain));
+                streams.push(stream_with_qos(&image, "sensor_msgs/msg/Image", Qos::SensorData, name, &frame, fps, domain));
+                streams.push(stream_with_qos(&cinfo, "sensor_msgs/msg/CameraInfo", Qos::SensorData, name, &frame, fps, domain));
                 info.intrinsics.insert(s.to_string(), stream_intrinsics(profile, s));
             }
             info.details.insert("profile".into(), profile_name(profile).to_string());
@@ -199,27 +179,27 @@ pub fn describe(d: &DeviceConfig, profile: &D435Profile) -> Result<DeviceDescrip
         DeviceKind::SimT265 => {
             let frame = format!("{name}_pose_frame");
             frames[0].child = frame.clone();
-            streams.push(stream(&topics::odometry_topic(name), "nav_msgs/msg/Odometry", Qos::Reliable, name, &format!("{name}_odom_frame"), T265_RATE, TimeDomain::Device));
+            streams.push(stream_with_qos(&topics::odometry_topic(name), "nav_msgs/msg/Odometry", Qos::Reliable, name, &format!("{name}_odom_frame"), T265_RATE, TimeDomain::Device));
             base_info(d, "Intel RealSense T265")
         }
         DeviceKind::SimMti300 => {
-            streams.push(stream(topics::IMU_DATA, "sensor_msgs/msg/Imu", Qos::Reliable, name, &link, IMU_RATE, TimeDomain::Device));
-            streams.push(stream(topics::IMU_MAG, "sensor_msgs/msg/MagneticField", Qos::Reliable, name, &link, MAG_RATE, TimeDomain::Device));
-            streams.push(stream(topics::IMU_RAW, RAW_BYTES_TYPE, Qos::Reliable, name, &link, 0.0, TimeDomain::Host));
+            streams.push(stream_with_qos(topics::IMU_DATA, "sensor_msgs/msg/Imu", Qos::Reliable, name, &link, IMU_RATE, TimeDomain::Device));
+            streams.push(stream_with_qos(topics::IMU_MAG, "sensor_msgs/msg/MagneticField", Qos::Reliable, name, &link, MAG_RATE, TimeDomain::Device));
+            streams.push(stream_with_qos(topics::IMU_RAW, RAW_BYTES_TYPE, Qos::Reliable, name, &link, 0.0, TimeDomain::Host));
             let mut info = base_info(d, "Xsens MTi-300-2A8G4");
             info.details.insert("baud".into(), d.baud.unwrap_or(460_800).to_string());
             info
         }
         DeviceKind::SimZedF9p => {
-            streams.push(stream(topics::GNSS_FIX, "sensor_msgs/msg/NavSatFix", Qos::Reliable, name, &link, GNSS_RATE, TimeDomain::Gnss));
-            streams.push(stream(topics::GNSS_VEL, "geometry_msgs/msg/TwistWithCovarianceStamped", Qos::Reliable, name, &link, GNSS_RATE, TimeDomain::Gnss));
-            streams.push(stream(topics::GNSS_RTK, "diagnostic_msgs/msg/DiagnosticStatus", Qos::Reliable, name, &link, GNSS_RATE, TimeDomain::Gnss));
-            streams.push(stream(topics::GNSS_RAW, RAW_BYTES_TYPE, Qos::Reliable, name, &link, 0.0, TimeDomain::Host));
+            streams.push(stream_with_qos(topics::GNSS_FIX, "sensor_msgs/msg/NavSatFix", Qos::Reliable, name, &link, GNSS_RATE, TimeDomain::Gnss));
+            streams.push(stream_with_qos(topics::GNSS_VEL, "geometry_msgs/msg/TwistWithCovarianceStamped", Qos::Reliable, name, &link, GNSS_RATE, TimeDomain::Gnss));
+            streams.push(stream_with_qos(topics::GNSS_RTK, "diagnostic_msgs/msg/DiagnosticStatus", Qos::Reliable, name, &link, GNSS_RATE, TimeDomain::Gnss));
+            streams.push(stream_with_qos(topics::GNSS_RAW, RAW_BYTES_TYPE, Qos::Reliable, name, &link, 0.0, TimeDomain::Host));
             base_info(d, "u-blox ZED-F9P")
         }
         DeviceKind::SimGroundTruth => {
             frames.clear();
-            streams.push(stream(topics::GROUND_TRUTH_ODOM, "nav_msgs/msg/Odometry", Qos::Reliable, name, topics::WORLD_FRAME, TRUTH_RATE, TimeDomain::Host));
+            streams.push(stream_with_qos(topics::GROUND_TRUTH_ODOM, "nav_msgs/msg/Odometry", Qos::Reliable, name, topics::WORLD_FRAME, TRUTH_RATE, TimeDomain::Host));
             base_info(d, "simulator ground truth")
         }
         other => return Err(DeviceError::NotBuiltIn { device: name.into(), kind: other.as_str().into(), why: "a real device kind, not a simulated one".into() }),

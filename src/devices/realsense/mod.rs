@@ -23,12 +23,12 @@ use crate::config::DeviceKind;
 use super::camera_streams::depth_optical_in_link;
 use crate::session::topics::{self, camera_topics, optical_frame};
 use super::producer::{Clock, DeviceDescription, DeviceError, Producer};
+use super::stream_with_qos;
 use crate::geom::{Pose, Quat, Vec3};
 use crate::sample::*;
-use crate::session::manifest::{DeviceInfo, StreamInfo};
+use crate::session::manifest::DeviceInfo;
 use crate::session::ros2::encode::StaticTransform;
 use crate::session::ros2::Qos;
-use crate::session::writer::StreamDef;
 use crate::timesync::StampEstimator;
 
 /// Topics and calibration of one image stream.
@@ -136,13 +136,6 @@ fn stream_in_depth(e: &Extrinsics) -> Pose {
     Pose::new(Vec3::from_array(inv.translation.map(|x| x as f64)), quat_from_rows(inv.rotation_rows()))
 }
 
-fn stream(topic: &str, ty: &str, qos: Qos, device: &str, frame: &str, rate: f64, domain: TimeDomain) -> (StreamDef, StreamInfo) {
-    (
-        StreamDef::new(topic, ty, qos),
-        StreamInfo { device: device.into(), ros_type: ty.into(), frame_id: frame.into(), nominal_rate_hz: rate, time_domain: domain, messages: 0 },
-    )
-}
-
 fn fmt3(v: [f32; 3]) -> String {
     format!("[{}, {}, {}]", v[0], v[1], v[2])
 }
@@ -204,8 +197,8 @@ impl FrameMapper {
                 _ => depth_optical,
             };
             frames.push(StaticTransform { parent: link.clone(), child: frame.clone(), pose });
-            streams.push(stream(&image, "sensor_msgs/msg/Image", Qos::SensorData, name, &frame, rate, time_domain(s.kind)));
-            streams.push(stream(&cinfo, "sensor_msgs/msg/CameraInfo", Qos::SensorData, name, &frame, rate, time_domain(s.kind)));
+            streams.push(stream_with_qos(&image, "sensor_msgs/msg/Image", Qos::SensorData, name, &frame, rate, time_domain(s.kind)));
+            streams.push(stream_with_qos(&cinfo, "sensor_msgs/msg/CameraInfo", Qos::SensorData, name, &frame, rate, time_domain(s.kind)));
             let k = intrinsics(k);
             info.intrinsics.insert(sname.clone(), k.clone());
             set_rate = f64::max(set_rate, rate);
@@ -220,12 +213,12 @@ impl FrameMapper {
         if let Some(p) = d.stream(StreamKind::Pose) {
             // As the simulated T265: the pose frame is the device's mounted frame.
             frames[0].child = pose_frame.clone();
-            streams.push(stream(&odom, "nav_msgs/msg/Odometry", Qos::Reliable, name, &odom_frame, p.fps as f64, time_domain(StreamKind::Pose)));
+            streams.push(stream_with_qos(&odom, "nav_msgs/msg/Odometry", Qos::Reliable, name, &odom_frame, p.fps as f64, time_domain(StreamKind::Pose)));
         }
         let metadata = topics::metadata_topic(name);
         if set_rate > 0.0 {
             // One message per image, in bursts of one frame set: nominal at the frame-set rate.
-            streams.push(stream(&metadata, "diagnostic_msgs/msg/DiagnosticStatus", Qos::Reliable, name, &link, set_rate, TimeDomain::Host));
+            streams.push(stream_with_qos(&metadata, "diagnostic_msgs/msg/DiagnosticStatus", Qos::Reliable, name, &link, set_rate, TimeDomain::Host));
         }
         // A recording read directly involved no librealsense runtime.
         let runtime = if d.runtime == sensorbox_realsense::RuntimeVersion::NONE { String::new() } else { d.runtime.to_string() };
