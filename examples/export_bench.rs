@@ -5,13 +5,14 @@
 //!
 //! Run: `cargo run --release --example export_bench -- [SESSION] [--threads N] [--repeat R]`
 //! (default: a 6 s small-profile simulated session in the temp dir, 2 threads, best of 3).
-//! Output goes to the system temp dir and is deleted after each run.
+//! Output goes to the system temp dir and is deleted after each run. Exits 1 when PNG export at
+//! the default setting runs at less than half the baseline's speed (issue 18's goal).
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use sensorbox::config::{BoxConfig, SimProfile};
-use sensorbox::reader::export::{export, ExportOptions, Format};
+use sensorbox::reader::export::{export, ExportOptions, Format, PngCompression};
 use sensorbox::reader::session::SessionReader;
 use sensorbox::reader::sync::{synchronise, SyncOptions, SyncResult};
 use sensorbox::session::ros2::decode;
@@ -54,21 +55,36 @@ fn main() {
         (times.into_iter().fold(f64::INFINITY, f64::min), bytes)
     };
     let (t_base, b_base) = best(&mut |out| pool.install(|| baseline(&reader, &sync, out)));
-    let run_export = |formats: &str| {
+    let run_export = |formats: &str, png: PngCompression| {
         let formats = Format::parse_list(formats).expect("formats");
         best(&mut |out| {
-            let opts = ExportOptions { out: out.into(), formats: formats.clone(), streams: vec![], ply_frame: None, trajectory: None, progress: false };
+            let opts = ExportOptions { out: out.into(), formats: formats.clone(), streams: vec![], ply_frame: None, trajectory: None, png, progress: false };
             pool.install(|| export(&reader, &sync, &opts)).expect("export").bytes
         })
     };
-    let (t_png, b_png) = run_export("color,depth,ir");
-    let (t_raw, b_raw) = run_export("raw");
+    let (t_png, b_png) = run_export("color,depth,ir", PngCompression::Fast);
+    let (t_small, b_small) = run_export("color,depth,ir", PngCompression::Small);
+    let (t_raw, b_raw) = run_export("raw", PngCompression::Fast);
     let line = |name: &str, t: f64, b: u64| {
-        println!("{name:<44} {:>8.1} sets/s {:>8.1} MB/s written  {:>6.2} s  ratio to baseline {:.2}", sets / t, b as f64 / 1e6 / t, t, (sets / t) / (sets / t_base));
+        println!(
+            "{name:<44} {:>8.1} sets/s {:>8.1} MB/s written  {:>6.2} s  ratio to baseline {:.2}  bytes {:.2} of the baseline's",
+            sets / t,
+            b as f64 / 1e6 / t,
+            t,
+            (sets / t) / (sets / t_base),
+            b as f64 / b_base as f64
+        );
     };
     line("baseline: same frames, bytes written as read", t_base, b_base);
-    line("export color,depth,ir (PNG)", t_png, b_png);
+    line("export color,depth,ir (PNG, --png fast)", t_png, b_png);
+    line("export color,depth,ir (PNG, --png small)", t_small, b_small);
     line("export raw (+ JSON sidecars)", t_raw, b_raw);
+    // Issue 18's goal: PNG export (the default setting) at half the speed of the raw copy or better.
+    let ratio = t_base / t_png;
+    if ratio < 0.5 {
+        eprintln!("goal missed: PNG export at {ratio:.2} of the raw copy (goal >= 0.5)");
+        std::process::exit(1);
+    }
 }
 
 /// Reads the sets' frames as the export does and writes each image's bytes, unencoded, one file

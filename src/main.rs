@@ -137,6 +137,10 @@ enum Command {
         /// Trajectory for world clouds: eif, ground-truth, ... (default eif, else ground-truth).
         #[arg(long)]
         trajectory: Option<String>,
+        /// PNG compression: fast (fdeflate after the Up filter) or small (zlib level 6 after
+        /// adaptive filters: smaller files, several times slower).
+        #[arg(long, default_value = "fast")]
+        png: sensorbox::reader::export::PngCompression,
         /// Worker threads (default: all cores).
         #[arg(long)]
         threads: Option<usize>,
@@ -457,8 +461,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Fuse { session, out, json } => fuse_cmd(&session, out, json),
         Command::Demo { out, duration, profile, seed } => demo(out, duration, profile, seed),
         Command::Sync { session, sync, out, json } => sync_cmd(&session, &sync, out, json),
-        Command::Export { session, out, formats, streams, sync, frame, trajectory, threads, json } => {
-            export_cmd(&session, out, &formats, streams, &sync, frame, trajectory, threads, json)
+        Command::Export { session, out, formats, streams, sync, frame, trajectory, png, threads, json } => {
+            export_cmd(&session, out, &formats, streams, &sync, frame, trajectory, png, threads, json)
         }
         Command::ImportBag { bags, out, name, config } => import_bag(&bags, &out, &name, config.as_deref()),
         Command::Map(args) => map_cmd(&args),
@@ -653,6 +657,7 @@ fn export_cmd(
     args: &SyncArgs,
     frame: Option<sensorbox::reader::export::PlyFrame>,
     trajectory: Option<String>,
+    png: sensorbox::reader::export::PngCompression,
     threads: Option<usize>,
     json: bool,
 ) -> Result<ExitCode> {
@@ -668,7 +673,7 @@ fn export_cmd(
     let result = sync::synchronise(&reader, &args.options(Vec::new()));
     spinner.finish_and_clear();
     let result = result?;
-    let opts = export::ExportOptions { out, formats, streams, ply_frame: frame, trajectory, progress: std::io::stderr().is_terminal() };
+    let opts = export::ExportOptions { out, formats, streams, ply_frame: frame, trajectory, png, progress: std::io::stderr().is_terminal() };
     let report = export::export(&reader, &result, &opts)?;
     if json {
         println!("{}", serde_json::to_string_pretty(&report)?);

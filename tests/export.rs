@@ -133,6 +133,8 @@ print(json.dumps(out))
     assert!(e.contains("unknown stream \"cam_back/color\"") && e.contains("cam_front/color"), "{e}");
     let e = run_err(bin().arg("export").arg(&session).arg("--out").arg(tmp.path().join("x")).args(["--formats", "color,tiff"]));
     assert!(e.contains("unknown export format \"tiff\"") && e.contains("depth-preview"), "{e}");
+    let e = run_err(bin().arg("export").arg(&session).arg("--out").arg(tmp.path().join("x")).args(["--png", "zip"]));
+    assert!(e.contains("unknown PNG compression \"zip\"") && e.contains("fast, small"), "{e}");
     let e = run_err(bin().arg("sync").arg(tmp.path()));
     assert!(e.contains("is not a session"), "{e}");
     let e = run_err(bin().arg("sync").arg(&session).args(["--increment", "0"]));

@@ -1,7 +1,45 @@
 //! PNG: 8-bit RGB and grey, 16-bit grey (depth in millimetres), from borrowed rows. One
-//! encoder (fast deflate, the png crate's adaptive filter): deterministic for given pixels.
+//! encoder, deterministic for given pixels, at one of two settings ([`PngCompression`]).
 
 use super::ImageRows;
+
+/// How hard the encoder compresses: a trade of export speed against file size.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PngCompression {
+    /// fdeflate's ultra-fast mode after the `Sub` filter: several times the speed of `Small` for
+    /// files a tenth larger (BENCHMARKS.md, export). `Sub` rather than the png crate's pairing
+    /// (`Compression::Fastest`, `Up`): measured on 424x240 frames here, the same size for colour
+    /// and depth (0.57 / 0.40 of raw against 0.56 / 0.38) at half the time for colour.
+    #[default]
+    Fast,
+    /// zlib's default level (6) after the adaptive per-row filter choice (the png crate's
+    /// `Compression::Balanced`): the smallest files of the two, the slowest.
+    Small,
+}
+
+impl std::str::FromStr for PngCompression {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "fast" => Ok(PngCompression::Fast),
+            "small" => Ok(PngCompression::Small),
+            _ => Err(format!("unknown PNG compression {s:?} (fast, small)")),
+        }
+    }
+}
+
+impl PngCompression {
+    fn apply<W: std::io::Write>(self, enc: &mut png::Encoder<'_, W>) {
+        match self {
+            PngCompression::Fast => {
+                enc.set_deflate_compression(png::DeflateCompression::FdeflateUltraFast);
+                enc.set_filter(png::Filter::Sub);
+            }
+            PngCompression::Small => enc.set_compression(png::Compression::Balanced),
+        }
+    }
+}
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum PngKind {
@@ -18,20 +56,25 @@ impl PngKind {
     }
 }
 
-fn encode(width: u32, height: u32, color: png::ColorType, depth: png::BitDepth, packed: &[u8]) -> Result<Vec<u8>, png::EncodingError> {
+fn encode(width: u32, height: u32, color: png::ColorType, depth: png::BitDepth, packed: &[u8], c: PngCompression) -> Result<Vec<u8>, png::EncodingError> {
     let mut out = Vec::with_capacity(packed.len() / 2 + 1024);
     let mut enc = png::Encoder::new(&mut out, width, height);
     enc.set_color(color);
     enc.set_depth(depth);
-    enc.set_compression(png::Compression::Fast);
+    c.apply(&mut enc);
     let mut w = enc.write_header()?;
     w.write_image_data(packed)?;
     w.finish()?;
     Ok(out)
 }
 
-/// Encodes 8-bit rows as PNG. Padded rows are packed once here; packed rows are encoded in place.
+/// Encodes 8-bit rows as PNG ([`PngCompression::Fast`]).
 pub fn encode_png(image: ImageRows<'_>, kind: PngKind) -> Result<Vec<u8>, png::EncodingError> {
+    encode_png_with(image, kind, PngCompression::Fast)
+}
+
+/// Encodes 8-bit rows as PNG. Padded rows are packed once here; packed rows are encoded in place.
+pub fn encode_png_with(image: ImageRows<'_>, kind: PngKind, c: PngCompression) -> Result<Vec<u8>, png::EncodingError> {
     let row = image.width as usize * kind.bytes_per_pixel();
     let (color, depth) = match kind {
         PngKind::Rgb8 => (png::ColorType::Rgb, png::BitDepth::Eight),
@@ -39,19 +82,24 @@ pub fn encode_png(image: ImageRows<'_>, kind: PngKind) -> Result<Vec<u8>, png::E
     };
     let n = image.height as usize;
     if image.step == row {
-        return encode(image.width, image.height, color, depth, &image.data[..row * n]);
+        return encode(image.width, image.height, color, depth, &image.data[..row * n], c);
     }
     let mut packed = Vec::with_capacity(row * n);
     for y in 0..n {
         packed.extend_from_slice(image.row(y, row));
     }
-    encode(image.width, image.height, color, depth, &packed)
+    encode(image.width, image.height, color, depth, &packed, c)
+}
+
+/// Encodes 16-bit grey samples (row-major, no padding) as PNG ([`PngCompression::Fast`]).
+pub fn encode_png_u16(width: u32, height: u32, samples: &[u16]) -> Result<Vec<u8>, png::EncodingError> {
+    encode_png_u16_with(width, height, samples, PngCompression::Fast)
 }
 
 /// Encodes 16-bit grey samples (row-major, no padding) as PNG, big-endian as PNG requires.
-pub fn encode_png_u16(width: u32, height: u32, samples: &[u16]) -> Result<Vec<u8>, png::EncodingError> {
+pub fn encode_png_u16_with(width: u32, height: u32, samples: &[u16], c: PngCompression) -> Result<Vec<u8>, png::EncodingError> {
     let be: Vec<u8> = samples.iter().flat_map(|v| v.to_be_bytes()).collect();
-    encode(width, height, png::ColorType::Grayscale, png::BitDepth::Sixteen, &be)
+    encode(width, height, png::ColorType::Grayscale, png::BitDepth::Sixteen, &be, c)
 }
 
 /// Metres to whole millimetres for a 16-bit depth PNG: 0 stays "no depth", beyond 65.535 m
@@ -74,6 +122,22 @@ mod tests {
         let info = dec.next_frame(&mut buf).unwrap();
         buf.truncate(info.buffer_size());
         (info, buf)
+    }
+
+    #[test]
+    fn both_compressions_give_the_same_pixels_and_small_is_smaller() {
+        // A smooth depth-like ramp with noise: what either setting must keep exactly.
+        let samples: Vec<u16> = (0..160 * 120).map(|i| (800 + (i % 160) * 3 + (i * 7919 % 5)) as u16).collect();
+        let rgb: Vec<u8> = (0..160 * 120 * 3).map(|i| ((i / 3 % 160) as u8).wrapping_add((i * 31 % 7) as u8)).collect();
+        let (fast, small) = (encode_png_u16_with(160, 120, &samples, PngCompression::Fast).unwrap(), encode_png_u16_with(160, 120, &samples, PngCompression::Small).unwrap());
+        assert_eq!(decode(&fast).1, decode(&small).1);
+        assert!(small.len() < fast.len(), "small {} vs fast {}", small.len(), fast.len());
+        let rows = ImageRows::packed(160, 120, 3, &rgb);
+        let (fast, small) = (encode_png_with(rows, PngKind::Rgb8, PngCompression::Fast).unwrap(), encode_png_with(rows, PngKind::Rgb8, PngCompression::Small).unwrap());
+        assert_eq!(decode(&fast).1, rgb);
+        assert_eq!(decode(&small).1, rgb);
+        assert_eq!("small".parse::<PngCompression>(), Ok(PngCompression::Small));
+        assert!("zip".parse::<PngCompression>().unwrap_err().contains("fast, small"));
     }
 
     #[test]

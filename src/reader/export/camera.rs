@@ -192,12 +192,12 @@ pub(super) fn export_job(ctx: &Ctx, job: &Job) -> Result<Vec<(String, u64)>, Exp
         match kind.as_str() {
             "color" if f.contains(&Format::Color) && selected(kind) => {
                 let path = dir.join("color").join(file_name(cam, "color", job.set, t, "png"));
-                let png = encode_png(img.rows(), PngKind::Rgb8).map_err(png_err(&path))?;
+                let png = encode_png_with(img.rows(), PngKind::Rgb8, ctx.opts.png).map_err(png_err(&path))?;
                 put("color", path, &png)?;
             }
             "infra1" | "infra2" if f.contains(&Format::Ir) && selected(kind) => {
                 let path = dir.join(kind.as_str()).join(file_name(cam, kind, job.set, t, "png"));
-                let png = encode_png(img.rows(), PngKind::Gray8).map_err(png_err(&path))?;
+                let png = encode_png_with(img.rows(), PngKind::Gray8, ctx.opts.png).map_err(png_err(&path))?;
                 put("ir", path, &png)?;
             }
             "depth" if selected(kind) => {
@@ -205,12 +205,12 @@ pub(super) fn export_job(ctx: &Ctx, job: &Job) -> Result<Vec<(String, u64)>, Exp
                     if f.contains(&Format::Depth) {
                         let path = dir.join("depth").join(file_name(cam, "depth_mm", job.set, t, "png"));
                         let mm: Vec<u16> = z.iter().map(|z| metres_to_mm(*z)).collect();
-                        let png = encode_png_u16(img.width, img.height, &mm).map_err(png_err(&path))?;
+                        let png = encode_png_u16_with(img.width, img.height, &mm, ctx.opts.png).map_err(png_err(&path))?;
                         put("depth", path, &png)?;
                     }
                     if f.contains(&Format::DepthPreview) {
                         let path = dir.join("depth_preview").join(file_name(cam, "depth_preview", job.set, t, "png"));
-                        let png = encode_png(ImageRows::packed(img.width, img.height, 3, &depth_preview(z)), PngKind::Rgb8).map_err(png_err(&path))?;
+                        let png = encode_png_with(ImageRows::packed(img.width, img.height, 3, &depth_preview(z)), PngKind::Rgb8, ctx.opts.png).map_err(png_err(&path))?;
                         put("depth-preview", path, &png)?;
                     }
                 }
@@ -233,10 +233,10 @@ pub(super) fn export_job(ctx: &Ctx, job: &Job) -> Result<Vec<(String, u64)>, Exp
             let t = depth.frame.t_ns;
             let path = dir.join("depth_aligned_to_color").join(file_name(cam, "depth_mm_aligned", job.set, t, "png"));
             let mm: Vec<u16> = zbuf.iter().map(|z| metres_to_mm(*z)).collect();
-            let png = encode_png_u16(rig.color.width, rig.color.height, &mm).map_err(png_err(&path))?;
+            let png = encode_png_u16_with(rig.color.width, rig.color.height, &mm, ctx.opts.png).map_err(png_err(&path))?;
             put("aligned", path, &png)?;
             let path = dir.join("color_aligned_to_depth").join(file_name(cam, "color_aligned", job.set, t, "png"));
-            let png = encode_png(ImageRows::packed(rig.depth.width, rig.depth.height, 3, rgb), PngKind::Rgb8).map_err(png_err(&path))?;
+            let png = encode_png_with(ImageRows::packed(rig.depth.width, rig.depth.height, 3, rgb), PngKind::Rgb8, ctx.opts.png).map_err(png_err(&path))?;
             put("aligned", path, &png)?;
             if f.contains(&Format::Raw) {
                 let mm_bytes: Vec<u8> = mm.iter().flat_map(|v| v.to_le_bytes()).collect();

@@ -23,7 +23,8 @@ use crate::camera::{CameraModel, RayTable};
 use crate::geom::Pose;
 use crate::reader::align::{depth_points, DepthColorRig};
 use crate::reader::camera::frame_pose;
-use crate::formats::png::{encode_png, encode_png_u16, metres_to_mm, PngKind};
+use crate::formats::png::{encode_png_u16_with, encode_png_with, metres_to_mm, PngKind};
+pub use crate::formats::png::PngCompression;
 use crate::formats::raw::RawSidecar;
 use crate::formats::{ply, tum, ImageRows};
 use crate::reader::poses::PoseSource;
@@ -162,6 +163,8 @@ pub struct ExportOptions {
     pub ply_frame: Option<PlyFrame>,
     /// Trajectory for world clouds (`eif`, `ground-truth`, ...); default `eif`, else ground truth.
     pub trajectory: Option<String>,
+    /// PNG encoder setting (speed against size).
+    pub png: PngCompression,
     /// Draw a progress bar on stderr when it is a terminal.
     pub progress: bool,
 }
@@ -178,6 +181,7 @@ pub struct ExportReport {
     pub formats: Vec<String>,
     pub ply_frame: Option<PlyFrame>,
     pub trajectory: Option<String>,
+    pub png: PngCompression,
     /// Files written per kind (`color`, `depth`, `raw`, `ply`, ...).
     pub files: BTreeMap<String, usize>,
     pub bytes: u64,
@@ -196,6 +200,7 @@ pub fn export(session: &SessionReader, sync: &SyncResult, opts: &ExportOptions) 
         reference: sync.streams[sync.reference].short.clone(),
         sets: sync.sets.len(),
         formats: opts.formats.iter().map(|f| f.name().to_string()).collect(),
+        png: opts.png,
         losses: sync.losses.iter().map(|(p, l)| format!("{}: {l}", p.display())).collect(),
         ..ExportReport::default()
     };
@@ -316,7 +321,7 @@ mod tests {
     use crate::reader::test_session;
 
     fn opts(out: &Path, formats: &str) -> ExportOptions {
-        ExportOptions { out: out.into(), formats: Format::parse_list(formats).unwrap(), streams: vec![], ply_frame: None, trajectory: None, progress: false }
+        ExportOptions { out: out.into(), formats: Format::parse_list(formats).unwrap(), streams: vec![], ply_frame: None, trajectory: None, png: PngCompression::Fast, progress: false }
     }
 
     fn read_png(path: &Path) -> (png::OutputInfo, Vec<u8>) {
