@@ -187,10 +187,12 @@ fn handle_camera(devices: &[(DeviceConfig, Arc<DeviceRuntime>)], e: &PlugEvent, 
     }
 }
 
-fn port_gone(port: &str, patience: Duration) -> bool {
+/// Whether the device node `port` comes to be there (`present`) or gone within `patience`:
+/// udev makes or removes the node and its link a little after the USB event.
+fn port_becomes(port: &str, present: bool, patience: Duration) -> bool {
     let t0 = Instant::now();
     loop {
-        if !Path::new(port).exists() {
+        if Path::new(port).exists() == present {
             return true;
         }
         if t0.elapsed() >= patience {
@@ -219,10 +221,8 @@ fn handle_usb(devices: &[(DeviceConfig, Arc<DeviceRuntime>)], e: &HotplugEvent, 
                 let what = format!("{} {} plugged in", known.model, usb.id());
                 std::thread::spawn(move || {
                     if let Some(port) = port {
-                        let t0 = Instant::now();
-                        while !Path::new(&port).exists() && t0.elapsed() < PORT_PATIENCE {
-                            std::thread::sleep(Duration::from_millis(50));
-                        }
+                        // Opened in any case: the back-off would try it anyway.
+                        port_becomes(&port, true, PORT_PATIENCE);
                     }
                     info!(device = rt.name, "{what}: opening it now");
                     rt.wake();
@@ -235,7 +235,7 @@ fn handle_usb(devices: &[(DeviceConfig, Arc<DeviceRuntime>)], e: &HotplugEvent, 
                 let why = format!("{} {} unplugged (USB hot-plug)", known.model, usb.id());
                 if let Some(port) = &cfg.port {
                     // Another adapter may have left: only this one's port going says it was it.
-                    if port_gone(port, Duration::from_secs(1)) {
+                    if port_becomes(port, false, Duration::from_secs(1)) {
                         rt.mark_lost(&why, events);
                     }
                 }
