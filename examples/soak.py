@@ -8,9 +8,9 @@ usage: python3 examples/soak.py [--minutes 30] [--profile small] [--exe PATH]   
 Each minute: start at 0 s, split at 20 s, stop at 40 s, idle until 60 s. The hammer sends
 status, sessions and malformed lines as fast as the daemon answers (at nice 19, in this
 process); the viewer does what the console page does (console_bench.Viewer). Resident memory
-(VmRSS) and the daemon's major page faults (a thread waiting for a page read back from
-disk: a memory-starved host stalls the producers so) are read every 10 s. At the end, for every session: the manifest finished, every file
-finished, no queue drops, each device's source drops equal to its streams' sequence gaps in
+(VmRSS) and the daemon's major page faults (a thread waiting for a page read back from disk:
+a memory-starved host stalls the producers so) are read every 10 s. At the end, for every
+session: the manifest finished, every file finished, no queue drops, each device's source drops equal to its streams' sequence gaps in
 the files, and only the simulated cameras dropping at the source (their configured drops and
 frames not rendered in time), and the serial devices' link counters (packets lost, UBX output
 lost, checksum errors, skipped bytes, overflow notices) all zero. Exit 1 if any of that fails
@@ -138,8 +138,9 @@ def main():
     after3 = next((kib for t, kib, _ in rss if t - t_start >= 180), rss[-1][1])
     # Major faults per minute of the run, to set beside the minutes whose sessions lost data.
     faults = {}
-    for (t0_, _, f0), (t1_, _, f1) in zip(rss, rss[1:]):
-        faults[int((t1_ - t_start) // 60)] = faults.get(int((t1_ - t_start) // 60), 0) + f1 - f0
+    for (_, _, f0), (t1, _, f1) in zip(rss, rss[1:]):
+        minute = int((t1 - t_start) // 60)
+        faults[minute] = faults.get(minute, 0) + f1 - f0
     growth = (rss[-1][1] - after3) / after3
     rendering = {d["name"]: d["rendering"] for d in status["devices"] if d.get("rendering")}
     print(f"soak, profile {a.profile}, {a.minutes} min: {len(sessions)} sessions of {a.minutes}, {total_bytes / 1e9:.2f} GB")
