@@ -10,10 +10,11 @@ status, sessions and malformed lines as fast as the daemon answers (at nice 19, 
 process); the viewer does what the console page does (console_bench.Viewer). Resident memory
 (VmRSS) and the daemon's major page faults (a thread waiting for a page read back from disk:
 a memory-starved host stalls the producers so) are read every 10 s. At the end, for every
-session: the manifest finished, every file finished, no queue drops, each device's source drops equal to its streams' sequence gaps in
-the files, and only the simulated cameras dropping at the source (their configured drops and
-frames not rendered in time), and the serial devices' link counters (packets lost, UBX output
-lost, checksum errors, skipped bytes, overflow notices) all zero. Exit 1 if any of that fails
+session: the manifest finished, every file finished, no queue drops, each device's source
+drops equal to its streams' sequence gaps in the files, and only the simulated cameras dropping
+at the source (their configured drops and frames not rendered in time), and the serial devices'
+link counters (packets lost, UBX output lost, checksum errors, skipped bytes, overflow notices)
+all zero. Exit 1 if any of that fails
 or memory grew by 5 % or more from the end of minute 3 to the end.
 """
 import argparse, json, os, socket, subprocess, sys, tempfile, threading, time, tomllib
