@@ -169,8 +169,11 @@ print(json.dumps({
 /// shows what the fusion buys, and with true poses the floor the depth noise sets. (On the small
 /// profile, half the focal length and twice the depth noise, the true-pose map alone is at 1.8 /
 /// 4.5 cm and fused poses give 2.06 / 5.18 cm: docs/mapping.md.)
+// Named to sort first: libtest starts tests in name order, and this one (its own 30 s full6
+// session) is the longest of the file; started first, it overlaps the others instead of
+// trailing them.
 #[test]
-fn fused_poses_map_meets_the_quality_goals() {
+fn a_map_with_fused_poses_meets_the_quality_goals() {
     // A session of its own: fuse writes eif.mcap into it.
     let tmp = tempfile::tempdir().unwrap();
     let mut config = BoxConfig::simulated();
