@@ -60,9 +60,13 @@ rs() { local d="$PWD/target/realsense-sdk/$1/lib"; shift; env PKG_CONFIG_PATH="$
 # and the cameras (feature `realsense`, on librealsense 2.53.1, the T265-capable runtime, via the
 # rs2_create_context shim), so that the SDK's bag-playback tests of tests/realsense.rs and of the
 # driver crate run in the same pass (building the workspace a second time for them took a
-# tenth of CI's time). The default build (no SDK: what `cargo run --release -- demo` builds)
-# differs only where a d435/t265 device is "not in this build"; this command does not build it.
+# tenth of CI's time).
 rs 2.53.1 cargo test --workspace --locked --features sensorbox/foxglove,sensorbox/realsense "$@"
+
+# The default build (no SDK: what `cargo run --release -- demo` builds) differs only where a
+# d435/t265 device is "not in this build": type-checked, so a change that breaks it fails here
+# (half a minute; building it too would cost a whole workspace build).
+cargo check --locked -p sensorbox --bins
 
 # The driver crate again on 2.56.5, the newest runtime (the change of PKG_CONFIG_PATH rebuilds
 # realsense-sys and the crate against it; the tests assert which runtime they ran on).
