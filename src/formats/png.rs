@@ -9,8 +9,8 @@ use super::ImageRows;
 pub enum PngCompression {
     /// fdeflate's ultra-fast mode after the `Sub` filter: several times the speed of `Small` for
     /// files a tenth larger (BENCHMARKS.md, export). `Sub` rather than the png crate's pairing
-    /// (`Compression::Fastest`, `Up`): measured on 424x240 frames here, the same size for colour
-    /// and depth (0.57 / 0.40 of raw against 0.56 / 0.38) at half the time for colour.
+    /// (`Compression::Fastest`, `Up`): in a one-off timing on 424x240 frames it gave the same
+    /// sizes in less time for colour.
     #[default]
     Fast,
     /// zlib's default level (6) after the adaptive per-row filter choice (the png crate's
