@@ -137,7 +137,7 @@ enum Command {
         /// Trajectory for world clouds: eif, ground-truth, ... (default eif, else ground-truth).
         #[arg(long)]
         trajectory: Option<String>,
-        /// PNG compression: fast (fdeflate after the Up filter) or small (zlib level 6 after
+        /// PNG compression: fast (fdeflate after the Sub filter) or small (zlib level 6 after
         /// adaptive filters: smaller files, several times slower).
         #[arg(long, default_value = "fast")]
         png: sensorbox::reader::export::PngCompression,
