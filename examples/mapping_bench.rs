@@ -186,23 +186,17 @@ fn main() {
     if mode == "deproject" {
         return;
     }
+    // `mesh`: only the Ball Pivoting and Poisson-disk lines (below), for before/after runs.
+    let mesh_only = mode == "mesh";
     let aff = Affine::from_pose(&Pose::new(Vec3::new(0.3, -0.2, 0.1), Quat::from_euler(0.0, 0.0, 0.01)));
-    for (name, cl) in &clouds {
+    for (name, cl) in clouds.iter().filter(|_| !mesh_only) {
         let rgb = colours(cl.len());
         let (t, n) = time(3, || voxel(cl, &rgb, &aff));
         println!("transform + voxel 0.01 {name}: {t:.3} s -> {n} voxels");
     }
-    let (t, tree) = time(3, || KdTree::new(&normals_in));
-    println!("kd-tree build 1M: {t:.3} s");
-    let (t, nrm) = time(3, || normals(&tree, &normals_in, 10, |q| [q[0], q[1], q[2] + 10.0]));
-    println!("normals knn-10 1M: {t:.3} s (tree not included)");
-    let mut f = std::io::BufWriter::new(std::fs::File::create(dir.join("normals_rust.f32")).unwrap());
-    for v in &nrm {
-        for x in v {
-            f.write_all(&x.to_le_bytes()).unwrap();
-        }
+    if !mesh_only {
+        normals_lines(&dir, &normals_in);
     }
-    drop(f);
     let hf_tree = KdTree::new(&hf);
     let s = mean_spacing(&hf_tree, &hf);
     let hf_n: Vec<[f32; 3]> = normals(&hf_tree, &hf, 10, |q| [q[0], q[1], q[2] + 10.0]);
@@ -219,4 +213,19 @@ fn main() {
     // Poisson-disk: the radius that leaves about 50 k of the 200 k points.
     let (t, keep) = time(3, || poisson_disk(&hf, 0.0178));
     println!("poisson-disk 200k -> {} samples (r 17.8 mm): {t:.3} s", keep.len());
+}
+
+/// The k-d tree and normals lines (1 M points), writing the normals for the Open3D comparison.
+fn normals_lines(dir: &std::path::Path, normals_in: &[[f32; 3]]) {
+    let (t, tree) = time(3, || KdTree::new(normals_in));
+    println!("kd-tree build 1M: {t:.3} s");
+    let (t, nrm) = time(3, || normals(&tree, normals_in, 10, |q| [q[0], q[1], q[2] + 10.0]));
+    println!("normals knn-10 1M: {t:.3} s (tree not included)");
+    let mut f = std::io::BufWriter::new(std::fs::File::create(dir.join("normals_rust.f32")).unwrap());
+    for v in &nrm {
+        for x in v {
+            f.write_all(&x.to_le_bytes()).unwrap();
+        }
+    }
+    drop(f);
 }

@@ -278,6 +278,10 @@ struct MeshArgs {
     /// Ball-Pivoting radii, metres, comma list (default: 1.5, 3 and 6 x the sample spacing).
     #[arg(long, value_delimiter = ',')]
     radii: Vec<f64>,
+    /// Tiles meshed independently (in parallel), side in metres (default 4): smaller tiles
+    /// hold less memory each and add more seam work.
+    #[arg(long)]
+    tile_size: Option<f64>,
 }
 
 fn init_logging() {

@@ -40,7 +40,7 @@ pub(crate) fn map_cmd(a: &MapArgs) -> Result<ExitCode> {
 
 pub(crate) fn mesh_cmd(a: &MeshArgs) -> Result<ExitCode> {
     use sensorbox::mapping::mesh_export::{mesh_map, write_gazebo_model, write_mesh_files, MeshOptions};
-    let opts = MeshOptions { sample_radius: a.sample_radius, radii: a.radii.clone(), gazebo: a.gazebo.clone() };
+    let opts = MeshOptions { sample_radius: a.sample_radius, radii: a.radii.clone(), gazebo: a.gazebo.clone(), tile_m: a.tile_size };
     let (mesh, mut report) = mesh_map(&a.map, &opts)?;
     report.outputs = write_mesh_files(&a.out, "mesh", &mesh)?;
     if let Some(name) = &a.gazebo {

@@ -85,6 +85,22 @@ impl KdTree {
         }
     }
 
+    /// Whether any point other than `except` lies within `r` of `q` (stops at the first).
+    pub fn any_within_except(&self, q: &[f32; 3], r: f32, except: [u32; 3]) -> bool {
+        !self.nodes.is_empty() && self.any_node(0, q, r * r, r, except)
+    }
+
+    fn any_node(&self, n: usize, q: &[f32; 3], r2: f32, r: f32, except: [u32; 3]) -> bool {
+        let node = self.nodes[n];
+        if node.axis == 3 {
+            return (node.start as usize..node.end as usize).any(|i| d2(q, &self.pts[i]) <= r2 && !except.contains(&self.ids[i]));
+        }
+        let diff = q[node.axis as usize] - node.split;
+        // The nearer side first: a point there is the likelier.
+        let (near, far) = if diff < 0.0 { (node.start, node.end) } else { (node.end, node.start) };
+        self.any_node(near as usize, q, r2, r, except) || (diff.abs() <= r && self.any_node(far as usize, q, r2, r, except))
+    }
+
     fn within_node(&self, n: usize, q: &[f32; 3], r2: f32, r: f32, out: &mut Vec<u32>) {
         let node = self.nodes[n];
         if node.axis == 3 {

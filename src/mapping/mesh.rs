@@ -47,42 +47,112 @@ fn unit(a: P) -> P {
 /// visited in a fixed pseudo-random order (deterministic) and kept when no kept point lies
 /// within the radius (a hash grid of cell `radius` answers that from 27 cells).
 pub fn poisson_disk(points: &[P], radius: f32) -> Vec<u32> {
-    let mut order: Vec<u32> = (0..points.len() as u32).collect();
+    let all: Vec<u32> = (0..points.len() as u32).collect();
+    poisson_disk_subset(points, &all, radius, 0)
+}
+
+/// [`poisson_disk`] over the points `subset` (indices into `points`), in an order shuffled by
+/// `seed`; returns the kept indices, ascending. A tile's points visited in a random order stay
+/// in cache, where a whole map's do not (the untiled sampling was 60 % of `mesh`'s time).
+pub fn poisson_disk_subset(points: &[P], subset: &[u32], radius: f32, seed: u64) -> Vec<u32> {
+    let mut order = subset.to_vec();
     // Fisher-Yates with a fixed LCG: the output does not depend on input order artefacts
     // (scan lines) and is the same run after run.
-    let mut s = 0x9E37_79B9_7F4A_7C15u64;
+    let mut s = 0x9E37_79B9_7F4A_7C15u64 ^ seed.wrapping_mul(0xD1B5_4A32_D192_ED03);
     for i in (1..order.len()).rev() {
         s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
         order.swap(i, ((s >> 33) % (i as u64 + 1)) as usize);
     }
     let inv = 1.0 / radius;
-    let cell = |p: &P| ((p[0] * inv).floor() as i32, (p[1] * inv).floor() as i32, (p[2] * inv).floor() as i32);
-    let mut grid: HashMap<(i32, i32, i32), Vec<u32>> = HashMap::new();
+    let cell = |p: &P| [geom_floor(p[0] * inv), geom_floor(p[1] * inv), geom_floor(p[2] * inv)];
+    // Kept points per cell as linked lists (head in the map, `next` per kept point): no
+    // allocation per cell, and a multiplicative hash instead of SipHash for the 27 lookups.
+    let mut heads: HashMap<u64, u32, std::hash::BuildHasherDefault<CellHasher>> = HashMap::default();
+    let mut next: Vec<u32> = Vec::new();
+    let mut kept: Vec<u32> = Vec::new();
     let r2 = radius * radius;
-    let mut kept = Vec::new();
+    const END: u32 = u32::MAX;
     for &i in &order {
         let p = points[i as usize];
-        let (cx, cy, cz) = cell(&p);
+        let c = cell(&p);
         let mut free = true;
-        'n: for dx in -1..=1 {
-            for dy in -1..=1 {
-                for dz in -1..=1 {
-                    if let Some(v) = grid.get(&(cx + dx, cy + dy, cz + dz)) {
-                        if v.iter().any(|&j| dot(sub(points[j as usize], p), sub(points[j as usize], p)) < r2) {
-                            free = false;
-                            break 'n;
-                        }
-                    }
+        // The point's own cell first: most rejections happen there.
+        'n: for (dx, dy, dz) in NEIGHBOUR_CELLS {
+            let mut k = heads.get(&cell_key([c[0] + dx, c[1] + dy, c[2] + dz])).copied().unwrap_or(END);
+            while k != END {
+                let q = points[kept[k as usize] as usize];
+                if dot(sub(q, p), sub(q, p)) < r2 {
+                    free = false;
+                    break 'n;
                 }
+                k = next[k as usize];
             }
         }
         if free {
-            grid.entry((cx, cy, cz)).or_default().push(i);
+            let slot = heads.entry(cell_key(c)).or_insert(END);
+            next.push(*slot);
+            *slot = kept.len() as u32;
             kept.push(i);
         }
     }
     kept.sort_unstable();
     kept
+}
+
+/// The 27 cells around a cell, its own first.
+const NEIGHBOUR_CELLS: [(i32, i32, i32); 27] = {
+    let mut out = [(0, 0, 0); 27];
+    let mut n = 1;
+    let mut d = 0;
+    while d < 27 {
+        let (dx, dy, dz) = (d % 3 - 1, (d / 3) % 3 - 1, d / 9 - 1);
+        if !(dx == 0 && dy == 0 && dz == 0) {
+            out[n] = (dx, dy, dz);
+            n += 1;
+        }
+        d += 1;
+    }
+    out
+};
+
+/// floor() as an integer without the libm call (saturates far beyond any map's extent).
+#[inline]
+fn geom_floor(x: f32) -> i32 {
+    let t = x as i32;
+    if t as f32 > x {
+        t - 1
+    } else {
+        t
+    }
+}
+
+#[inline]
+fn cell_key(c: [i32; 3]) -> u64 {
+    // 21 bits an axis: +-1 M cells, +-10 km at a 1 cm radius.
+    let m = |v: i32| (v as i64 as u64) & 0x1F_FFFF;
+    m(c[0]) | m(c[1]) << 21 | m(c[2]) << 42
+}
+
+/// A multiplicative hash for packed cell keys (Fibonacci hashing of one u64).
+#[derive(Default)]
+pub(crate) struct CellHasher(u64);
+
+impl std::hash::Hasher for CellHasher {
+    fn finish(&self) -> u64 {
+        // The product's high bits are the well-mixed ones; hashbrown indexes by the low ones.
+        self.0 ^ (self.0 >> 32)
+    }
+    fn write_u32(&mut self, v: u32) {
+        self.0 = (self.0.rotate_left(32) ^ v as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.0 = (self.0.rotate_left(8) ^ b as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        }
+    }
+    fn write_u64(&mut self, v: u64) {
+        self.0 = (v ^ (v >> 29)).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    }
 }
 
 /// Mean distance from each point to its nearest neighbour (on a sample of up to 20 000).
@@ -187,6 +257,8 @@ enum EdgeState {
     Closed,
 }
 
+type EdgeMap = HashMap<(u32, u32), Edge, std::hash::BuildHasherDefault<CellHasher>>;
+
 #[derive(Debug, Clone, Copy)]
 struct Edge {
     opposite: u32,
@@ -196,14 +268,22 @@ struct Edge {
 /// Ball Pivoting over `radii` (ascending). Returns triangles as vertex indices, oriented so
 /// their normal agrees with the point normals.
 pub fn ball_pivoting(points: &[P], normals: &[P], radii: &[f32]) -> Vec<[u32; 3]> {
+    ball_pivoting_region(points, normals, radii, points.len(), &vec![true; points.len()])
+}
+
+/// [`ball_pivoting`] of one tile: seeds only among the first `seeds` points (the tile's own),
+/// and the front pivots only on edges whose two ends are `active` (the tile and a band around
+/// it wide enough for every triangle whose centroid is the tile's); the rest of the points are
+/// there for the pivots to see.
+pub fn ball_pivoting_region(points: &[P], normals: &[P], radii: &[f32], seeds: usize, active: &[bool]) -> Vec<[u32; 3]> {
     let tree = KdTree::new(points);
     let mut tris: Vec<[u32; 3]> = Vec::new();
-    let mut edges: HashMap<(u32, u32), Edge> = HashMap::new();
+    let mut edges: EdgeMap = HashMap::default();
     let mut used = vec![false; points.len()];
     let mut front_deg = vec![0u32; points.len()];
     let mut queue: VecDeque<(u32, u32)> = VecDeque::new();
     let mut nb = Vec::new();
-    let mut nb2 = Vec::new();
+    let mut knn = Vec::new();
     for (ri, &r) in radii.iter().enumerate() {
         if ri > 0 {
             // A larger ball may close what the smaller one left open.
@@ -223,7 +303,8 @@ pub fn ball_pivoting(points: &[P], normals: &[P], radii: &[f32]) -> Vec<[u32; 3]
                 if e.state != EdgeState::Front {
                     continue;
                 }
-                match pivot(points, normals, &tree, i, j, e.opposite, r, &used, &front_deg, &mut nb) {
+                let pivoted = if active[i as usize] && active[j as usize] { pivot(points, normals, &tree, i, j, e.opposite, r, &used, &front_deg, &mut nb) } else { None };
+                match pivoted {
                     Some(k) if try_add(&mut edges, &mut used, &mut front_deg, &mut queue, &mut tris, [j, i, k]) => {}
                     _ => {
                         if let Some(e) = edges.get_mut(&(i, j)) {
@@ -238,13 +319,13 @@ pub fn ball_pivoting(points: &[P], normals: &[P], radii: &[f32]) -> Vec<[u32; 3]
             }
             // Next seed among the points no triangle uses yet.
             let mut seeded = false;
-            while seed_from < points.len() {
+            while seed_from < seeds {
                 let p = seed_from as u32;
                 seed_from += 1;
                 if used[p as usize] {
                     continue;
                 }
-                if let Some(t) = seed(points, normals, &tree, p, r, &used, &mut nb, &mut nb2) {
+                if let Some(t) = seed(points, normals, &tree, p, r, &used, &mut nb, &mut knn) {
                     if try_add(&mut edges, &mut used, &mut front_deg, &mut queue, &mut tris, t) {
                         seeded = true;
                         break;
@@ -277,6 +358,26 @@ fn ball_centre(a: P, b: P, c: P, r: f32) -> Option<P> {
     Some(add(add(a, o), scale(unit(n), h2.sqrt())))
 }
 
+/// A pseudo-angle of the turn (x, y) in [0, 4): ordered as atan2(y, x) taken in [0, 2 pi),
+/// without the libm call (an eighth of the pivoting's time); about the angle itself near 0.
+#[inline]
+fn turn(y: f32, x: f32) -> f32 {
+    let s = x.abs() + y.abs();
+    if s == 0.0 {
+        return 0.0;
+    }
+    let d = y / s; // in [-1, 1]: sin-like
+    if x >= 0.0 {
+        if y >= 0.0 {
+            d
+        } else {
+            4.0 + d
+        }
+    } else {
+        2.0 - d
+    }
+}
+
 #[allow(clippy::too_many_arguments)]
 fn pivot(points: &[P], normals: &[P], tree: &KdTree, i: u32, j: u32, o: u32, r: f32, used: &[bool], front_deg: &[u32], nb: &mut Vec<u32>) -> Option<u32> {
     let (pi, pj, po) = (points[i as usize], points[j as usize], points[o as usize]);
@@ -294,10 +395,7 @@ fn pivot(points: &[P], normals: &[P], tree: &KdTree, i: u32, j: u32, o: u32, r: 
         // The new triangle (j, i, k) shares the edge reversed.
         let Some(ck) = ball_centre(pj, pi, pk, r) else { continue };
         let v1 = sub(ck, m);
-        let mut ang = dot(cross(v0, v1), axis).atan2(dot(v0, v1));
-        if ang < 0.0 {
-            ang += std::f32::consts::TAU;
-        }
+        let ang = turn(dot(cross(v0, v1), axis), dot(v0, v1));
         if ang < 1e-6 {
             continue;
         }
@@ -319,12 +417,15 @@ fn pivot(points: &[P], normals: &[P], tree: &KdTree, i: u32, j: u32, o: u32, r: 
 }
 
 #[allow(clippy::too_many_arguments)]
-fn seed(points: &[P], normals: &[P], tree: &KdTree, p: u32, r: f32, used: &[bool], nb: &mut Vec<u32>, nb2: &mut Vec<u32>) -> Option<[u32; 3]> {
+fn seed(points: &[P], normals: &[P], tree: &KdTree, p: u32, r: f32, used: &[bool], nb: &mut Vec<u32>, knn: &mut Vec<(f32, u32)>) -> Option<[u32; 3]> {
     let pp = points[p as usize];
-    tree.within(&pp, 2.0 * r, nb);
-    nb.retain(|&q| q != p && !used[q as usize]);
-    nb.sort_by(|&a, &b| dot(sub(points[a as usize], pp), sub(points[a as usize], pp)).total_cmp(&dot(sub(points[b as usize], pp), sub(points[b as usize], pp))));
-    nb.truncate(16);
+    // The 10 nearest free points within 2r, from the 24 nearest points: a k-nearest query
+    // instead of every point within 2r sorted (hundreds at the largest radius), which was most
+    // of the time on a noisy map where many points never seed.
+    tree.knn(&pp, 24, knn);
+    let reach2 = 4.0 * r * r;
+    nb.clear();
+    nb.extend(knn.iter().filter(|&&(d2, q)| d2 <= reach2 && q != p && !used[q as usize]).map(|&(_, q)| q).take(10));
     for x in 0..nb.len() {
         for y in x + 1..nb.len() {
             let (mut q, mut s) = (nb[x], nb[y]);
@@ -340,8 +441,7 @@ fn seed(points: &[P], normals: &[P], tree: &KdTree, p: u32, r: f32, used: &[bool
                 continue;
             }
             let Some(c) = ball_centre(pp, points[q as usize], points[s as usize], r) else { continue };
-            tree.within(&c, r * 0.999, nb2);
-            if nb2.iter().all(|&v| v == p || v == q || v == s) {
+            if !tree.any_within_except(&c, r * 0.999, [p, q, s]) {
                 return Some([p, q, s]);
             }
         }
@@ -350,7 +450,7 @@ fn seed(points: &[P], normals: &[P], tree: &KdTree, p: u32, r: f32, used: &[bool
 }
 
 /// Adds triangle t (a, b, c) if that keeps every edge manifold; updates the front.
-fn try_add(edges: &mut HashMap<(u32, u32), Edge>, used: &mut [bool], front_deg: &mut [u32], queue: &mut VecDeque<(u32, u32)>, tris: &mut Vec<[u32; 3]>, t: [u32; 3]) -> bool {
+fn try_add(edges: &mut EdgeMap, used: &mut [bool], front_deg: &mut [u32], queue: &mut VecDeque<(u32, u32)>, tris: &mut Vec<[u32; 3]>, t: [u32; 3]) -> bool {
     let es = [(t[0], t[1], t[2]), (t[1], t[2], t[0]), (t[2], t[0], t[1])];
     // A directed edge already used by a triangle, or its reverse closed: not manifold.
     for &(a, b, _) in &es {
@@ -387,10 +487,11 @@ fn try_add(edges: &mut HashMap<(u32, u32), Edge>, used: &mut [bool], front_deg: 
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    fn grid_plane(n: usize, h: f32, jitter: bool) -> Vec<P> {
+    /// A gently waving sheet of `n` x `n` points `h` apart, jittered by up to 15 % of `h`.
+    pub(crate) fn grid_plane(n: usize, h: f32, jitter: bool) -> Vec<P> {
         let mut s = 3u64;
         let mut rnd = || {
             s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);

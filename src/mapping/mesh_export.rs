@@ -13,7 +13,7 @@ use super::io::{read_ply, MapIoError};
 use crate::formats::png::{encode_png, PngKind};
 use crate::formats::{ply, ImageRows};
 use super::kdtree::KdTree;
-use super::mesh::{ball_pivoting, mean_spacing, normals, poisson_disk};
+use super::mesh_tiles::{tiled_colours, tiled_mean_spacing, tiled_poisson_disk, tiled_surface, Buckets, Tiling};
 use super::MappingError;
 
 type P = [f32; 3];
@@ -25,16 +25,40 @@ pub struct MeshOptions {
     /// Ball radii; default 1.5, 3 and 6 x the samples' mean spacing.
     pub radii: Vec<f64>,
     pub gazebo: Option<String>,
+    /// Tile side, metres (default [`DEFAULT_TILE_M`]).
+    pub tile_m: Option<f64>,
+}
+
+/// Tiles of 4 m: a few hundred thousand of a map's points each (they stay in cache), and a
+/// band of neighbours' points (about 0.3 m at the default radii) that adds about a third to
+/// each tile's work.
+pub const DEFAULT_TILE_M: f64 = 4.0;
+
+fn progress_bar(tiles: u64) -> indicatif::ProgressBar {
+    use std::io::IsTerminal;
+    if !std::io::stderr().is_terminal() {
+        return indicatif::ProgressBar::hidden();
+    }
+    let bar = indicatif::ProgressBar::new(tiles);
+    if let Ok(style) = indicatif::ProgressStyle::with_template("meshing {bar:30} {pos}/{len} tiles {elapsed}") {
+        bar.set_style(style);
+    }
+    bar
 }
 
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct MeshReport {
     pub map_points: usize,
+    /// Tile side, metres, and the tiles that hold map points.
+    pub tile_m: f32,
+    pub tiles: usize,
     pub map_spacing_m: f32,
     pub sample_radius_m: f32,
     pub samples: usize,
     pub radii_m: Vec<f32>,
     pub triangles: usize,
+    /// Triangles a tile made that the join dropped at a seam (their edge was taken).
+    pub seam_dropped: usize,
     pub vertices_used: usize,
     pub area_m2: f64,
     pub collision_triangles: usize,
@@ -66,38 +90,36 @@ fn sensor_path(map: &Path) -> Vec<P> {
         .collect()
 }
 
-/// Builds the mesh of a map.
+/// Builds the mesh of a map, tile by tile (`mesh_tiles`: tiles in parallel, one progress tick
+/// a tile).
 pub fn mesh_map(map: &Path, opts: &MeshOptions) -> Result<(Mesh, MeshReport), MappingError> {
     let cloud = read_ply(map)?;
     if cloud.positions.len() < 3 {
         return Err(MappingError::Io(MapIoError::Ply { path: map.into(), reason: format!("{} points: too few to mesh", cloud.positions.len()) }));
     }
-    let mut report = MeshReport { map_points: cloud.positions.len(), ..Default::default() };
-    let dense = KdTree::new(&cloud.positions);
-    let spacing = mean_spacing(&dense, &cloud.positions);
+    let tile_m = opts.tile_m.unwrap_or(DEFAULT_TILE_M) as f32;
+    if !(tile_m.is_finite() && tile_m > 0.0) {
+        return Err(MappingError::Mesh(format!("tile size {tile_m} m: must be positive")));
+    }
+    let mut report = MeshReport { map_points: cloud.positions.len(), tile_m, ..Default::default() };
+    let tiling = Tiling::new(&cloud.positions, tile_m);
+    let dense = Buckets::new(&tiling, &cloud.positions);
+    report.tiles = (0..tiling.len()).filter(|&t| !dense.of(t).is_empty()).count();
+    // A map's points are a voxel apart (1 cm by default): a 5 cm band finds every neighbour.
+    let spacing = tiled_mean_spacing(&tiling, &dense, &cloud.positions, 0.05);
     report.map_spacing_m = spacing;
     let radius = opts.sample_radius.map(|r| r as f32).unwrap_or(1.5 * spacing);
     if !(radius.is_finite() && radius > 0.0) {
         return Err(MappingError::Mesh(format!("sample radius {radius} m: must be positive")));
     }
     report.sample_radius_m = radius;
-    let keep = poisson_disk(&cloud.positions, radius);
+    let (keep, vertex_starts) = tiled_poisson_disk(&tiling, &dense, &cloud.positions, radius);
     let vertices: Vec<P> = keep.iter().map(|&i| cloud.positions[i as usize]).collect();
     report.samples = vertices.len();
-    info!(map_points = report.map_points, spacing_m = spacing, samples = vertices.len(), "Poisson-disk samples");
-    let tree = KdTree::new(&vertices);
-    let path = sensor_path(map);
-    let path_tree = KdTree::new(&path);
-    let nrm = normals(&tree, &vertices, 10, |p| {
-        // Towards the nearest position the sensor box had, or up without a path.
-        let mut out = Vec::with_capacity(1);
-        path_tree.knn(p, 1, &mut out);
-        match out.first() {
-            Some(&(_, i)) => path[i as usize],
-            None => [p[0], p[1], p[2] + 10.0],
-        }
-    });
-    let s_spacing = mean_spacing(&tree, &vertices);
+    info!(map_points = report.map_points, spacing_m = spacing, samples = vertices.len(), tiles = report.tiles, "Poisson-disk samples");
+    let samples = Buckets::new(&tiling, &vertices);
+    let s_spacing = tiled_mean_spacing(&tiling, &samples, &vertices, 4.0 * radius);
+    drop(samples);
     let radii: Vec<f32> = if opts.radii.is_empty() { vec![1.5 * s_spacing, 3.0 * s_spacing, 6.0 * s_spacing] } else { opts.radii.iter().map(|&r| r as f32).collect() };
     if radii.iter().any(|r| !(r.is_finite() && *r > 0.0)) {
         return Err(MappingError::Mesh(format!("ball radii {radii:?}: must be positive")));
@@ -105,8 +127,23 @@ pub fn mesh_map(map: &Path, opts: &MeshOptions) -> Result<(Mesh, MeshReport), Ma
     let mut radii = radii;
     radii.sort_by(f32::total_cmp);
     report.radii_m = radii.clone();
-    let triangles = ball_pivoting(&vertices, &nrm, &radii);
+    let path = sensor_path(map);
+    let path_tree = KdTree::new(&path);
+    let towards = |p: &P| {
+        // Towards the nearest position the sensor box had, or up without a path.
+        let mut out = Vec::with_capacity(1);
+        path_tree.knn(p, 1, &mut out);
+        match out.first() {
+            Some(&(_, i)) => path[i as usize],
+            None => [p[0], p[1], p[2] + 10.0],
+        }
+    };
+    let bar = progress_bar(tiling.len() as u64);
+    let surface = tiled_surface(&tiling, &vertices, vertex_starts, &radii, s_spacing, towards, || bar.inc(1));
+    bar.finish_and_clear();
+    let (nrm, triangles) = (surface.normals, surface.triangles);
     report.triangles = triangles.len();
+    report.seam_dropped = surface.seam_dropped;
     let mut used = vec![false; vertices.len()];
     for t in &triangles {
         for &v in t {
@@ -118,24 +155,8 @@ pub fn mesh_map(map: &Path, opts: &MeshOptions) -> Result<(Mesh, MeshReport), Ma
     info!(triangles = triangles.len(), area_m2 = report.area_m2, "Ball Pivoting");
     // Colour transfer: each vertex takes the mean colour of the dense map's points around it
     // (its 6 nearest), so the sparser mesh keeps the map's colours.
-    let colours: Vec<[u8; 3]> = match &cloud.rgb {
-        Some(rgb) => {
-            use rayon::prelude::*;
-            vertices
-                .par_iter()
-                .map_init(Vec::new, |out, v| {
-                    dense.knn(v, 6, out);
-                    let mut s = [0u32; 3];
-                    for &(_, i) in out.iter() {
-                        for k in 0..3 {
-                            s[k] += rgb[i as usize][k] as u32;
-                        }
-                    }
-                    let n = out.len().max(1) as u32;
-                    s.map(|c| ((c + n / 2) / n) as u8)
-                })
-                .collect()
-        }
+    let colours = match &cloud.rgb {
+        Some(rgb) => tiled_colours(&tiling, &dense, &cloud.positions, rgb, &vertices, radius),
         None => vec![[180, 180, 180]; vertices.len()],
     };
     Ok((Mesh { vertices, normals: nrm, colours, triangles }, report))

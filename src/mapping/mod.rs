@@ -9,6 +9,7 @@ pub mod io;
 pub mod kdtree;
 pub mod mesh;
 pub mod mesh_export;
+pub mod mesh_tiles;
 pub mod render;
 pub mod utm;
 pub mod voxel;
