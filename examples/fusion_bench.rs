@@ -3,9 +3,11 @@
 //!
 //! Times, on one session (best of 5 each): (a) reading the fused topics' raw messages from the
 //! MCAP files, (b) reading + CDR decoding + checking them into the fusion's inputs
-//! (`Inputs::load`), (c) the EIF alone over the merged streams (`run_eif`), (d) the whole
-//! computation without files (EIF, RTK-only and T265-only tracks, metrics against ground
-//! truth). Real time = the session's span.
+//! (`Inputs::load`), (c) the EIF alone over the merged streams (`run_eif`), (c') the same EIF
+//! with the RTS smoother (`run_eif_smoothed`: the forward pass recorded and spilled to a scratch
+//! file beside the session, the backward pass read back from it), (d) the whole computation
+//! without files (EIF and smoother, GNSS + IMU baseline, RTK-only and T265-only tracks, metrics
+//! against ground truth). Real time = the session's span.
 //!
 //! Make a 10-minute session with a 400 Hz IMU (the loop at 0.42 m/s, no cameras):
 //!   sed 's/^speed = 0.8 .*/speed = 0.42/' tests/fixtures/sim-no-cameras.toml > /tmp/bench-sim.toml
@@ -58,12 +60,15 @@ fn main() {
     let params = EifParams::default();
     let origin = tracks::choose_origin(&inp).map(|o| o.0);
     let (t_eif, run) = best(5, || sensorbox::fusion::eif_run::run_eif(&inp, origin.as_ref(), &params));
-    let (t_all, _) = best(3, || fusion::compute(&inp, &params));
+    let (t_rts, (_, smoothed)) = best(5, || sensorbox::fusion::eif_run::run_eif_smoothed(&inp, origin.as_ref(), &params, &dir).expect("smoother"));
+    let (t_all, _) = best(3, || fusion::compute_in(&inp, &params, &dir).expect("fusion"));
     println!("session: {} ({span:.1} s, IMU {:.0} Hz: {} samples, T265 {}, GNSS fixes {})", dir.display(), imu_rate, inp.imu.len(), inp.t265.len(), inp.fixes.len());
     println!("messages of the fused topics: {n} ({:.1} MB of CDR)", bytes as f64 / 1e6);
     println!("(a) read raw messages            {t_read:8.3} s  {:8.0}x real time", span / t_read);
     println!("(b) read + decode + check        {t_load:8.3} s  {:8.0}x real time", span / t_load);
     println!("(c) EIF over the merged streams  {t_eif:8.3} s  {:8.0}x real time  ({} output poses)", span / t_eif, run.traj.samples.len());
-    println!("(d) EIF + tracks + metrics       {t_all:8.3} s  {:8.0}x real time", span / t_all);
+    println!("(c') EIF + RTS smoother          {t_rts:8.3} s  {:8.0}x real time  ({} nodes, {:.0} MB scratch, at most {} nodes in memory)", span / t_rts, smoothed.stats.nodes, smoothed.stats.scratch_bytes as f64 / 1e6, smoothed.stats.max_nodes_in_memory);
+    println!("(d) EIF + smoother + tracks + metrics {t_all:8.3} s  {:8.0}x real time", span / t_all);
+    println!("(EIF + smoother) / EIF: {:.2}; whole computation without the smoother (d - c' + c): {:.3} s, so (d) is {:.2}x it", t_rts / t_eif, t_all - t_rts + t_eif, t_all / (t_all - t_rts + t_eif));
     println!("EIF / (read + decode): {:.2}", t_eif / t_load);
 }

@@ -5,7 +5,7 @@
 //! edited). MODE: `position` (true position, fused orientation), `orientation` (fused position,
 //! true orientation), `up` (fused, with the true height), `yaw` (fused, with the true heading).
 
-use sensorbox::fusion::output::write_mcap;
+use sensorbox::fusion::output::{write_mcap, Track, FUSED_TOPIC};
 use sensorbox::geom::{Quat, Vec3};
 use sensorbox::reader::poses::{load, PoseSource};
 use sensorbox::reader::session::SessionReader;
@@ -37,6 +37,7 @@ fn main() {
     }
     let traj = Trajectory::from_samples(&fused.trajectory.frame, &fused.trajectory.child_frame, samples);
     let twist = vec![(Vec3::ZERO, [0.0; 9]); traj.samples.len()];
-    let path = write_mcap(dir, &traj, &twist, Some(&fused.origin), &[]).expect("write eif.mcap");
+    // The causal track only: `map` then falls back from the smoothed poses to these.
+    let path = write_mcap(dir, &[Track { topic: FUSED_TOPIC, traj: &traj, twist: &twist }], Some(&fused.origin), &[]).expect("write eif.mcap");
     println!("{mode}: {} poses -> {}", traj.samples.len(), path.display());
 }

@@ -99,8 +99,9 @@ enum Command {
         #[command(subcommand)]
         command: CtlCommand,
     },
-    /// Pose fusion (EIF of IMU, RTK-GPS, T265): writes SESSION/eif.mcap and the localization
-    /// report (Table 1 metrics, tracks as TUM/CSV/KML/GeoJSON, plots) into SESSION/fusion.
+    /// Pose fusion (EIF of IMU, RTK-GPS, T265) and the offline RTS smoother over it: writes
+    /// SESSION/eif.mcap (/eif/odom causal, /smoothed/odom smoothed) and the localization report
+    /// (Table 1 metrics, tracks as TUM/CSV/KML/GeoJSON, plots) into SESSION/fusion.
     Fuse {
         session: PathBuf,
         /// Folder for the report and exchange files (default SESSION/fusion).
@@ -144,7 +145,8 @@ enum Command {
         /// exists, else sb).
         #[arg(long)]
         frame: Option<sensorbox::reader::export::PlyFrame>,
-        /// Trajectory for world clouds: eif, ground-truth, ... (default eif, else ground-truth).
+        /// Trajectory for world clouds: smoothed, eif, ground-truth, ... (default smoothed, else
+        /// eif for a session fused before the smoother, else ground-truth).
         #[arg(long)]
         trajectory: Option<String>,
         /// PNG compression: fast (fdeflate after the Sub filter) or small (zlib level 6 after
@@ -250,9 +252,11 @@ struct MapArgs {
     /// Use every N-th depth frame of each camera.
     #[arg(long, default_value_t = 1)]
     every: u32,
-    /// Where the box poses come from: eif (the fused trajectory, `sensorbox fuse`), rtk-imu (GNSS
-    /// position with IMU orientation) or ground-truth (the simulator's truth).
-    #[arg(long, default_value = "eif")]
+    /// Where the box poses come from: smoothed (the RTS-smoothed fused trajectory, `sensorbox
+    /// fuse`; a session fused before the smoother falls back to eif, said in a log line), eif
+    /// (the causal fused trajectory, the paper's filter), rtk-imu (GNSS position with IMU
+    /// orientation) or ground-truth (the simulator's truth).
+    #[arg(long, default_value = "smoothed")]
     poses: sensorbox::reader::poses::PoseSource,
     /// Also write map.pcd (PCL).
     #[arg(long)]

@@ -57,7 +57,7 @@ fn accuracy_goals_on_whole_loops_with_rtk_outages_and_each_sensor_missing() {
     for (k, seed) in [21u64, 22, 23].into_iter().enumerate() {
         let dir = simulate(tmp.path(), &text, seed, None);
         let inp = Inputs::load(&dir).unwrap();
-        let c = fusion::compute(&inp, &params);
+        let c = fusion::compute(&inp, &params).unwrap();
         let (eif, rtk, t265) = (&c.sources["eif"], &c.sources["rtk_gps"], &c.sources["t265"]);
         let eif_truth = eif.truth.as_ref().unwrap();
         let nees = eif.nees_position.as_ref().unwrap();
@@ -77,6 +77,23 @@ fn accuracy_goals_on_whole_loops_with_rtk_outages_and_each_sensor_missing() {
         assert!(nees.fraction_within_95 > 0.8, "seed {seed}: NEES inside its 95 % bounds only {:.1} % of the time", 100.0 * nees.fraction_within_95);
         assert_eq!(c.eif.stats.gnss_reinitialisations, 0);
         assert!(c.eif.stats.t265_displacement.applied > 1000 && c.eif.stats.imu_orientation.applied > 200);
+
+        // The RTS smoother over the same filter: every pose sees the whole session, so the
+        // outages are bridged from both ends.
+        let sm = &c.sources["smoothed"];
+        let sm_truth = sm.truth.as_ref().unwrap();
+        let sm_nees = sm.nees_position.as_ref().unwrap();
+        let (eif_out, sm_out) = (eif_truth.ape_rmse_by_rtk_state["none"], sm_truth.ape_rmse_by_rtk_state["none"]);
+        eprintln!(
+            "seed {seed} smoothed: APE RMSE {:.3} m ({:.2} of the EIF's), in outages {sm_out:.3} m ({:.2} of the EIF's {eif_out:.3} m), max {:.3} m; NEES mean {:.2}, {:.1} % inside 95 %; {} nodes, at most {} in memory",
+            ape(&c, "smoothed"), ape(&c, "smoothed") / ape(&c, "eif"), sm_out / eif_out, sm.ape_max.unwrap(), sm_nees.mean, 100.0 * sm_nees.fraction_within_95,
+            c.smoothed.stats.nodes, c.smoothed.stats.max_nodes_in_memory
+        );
+        assert_eq!(c.smoothed.traj.samples.len(), c.eif.traj.samples.len(), "same rate as the causal track");
+        assert!(c.smoothed.traj.samples.iter().zip(&c.eif.traj.samples).all(|(a, b)| a.t_ns == b.t_ns));
+        assert!(ape(&c, "smoothed") <= 0.8 * ape(&c, "eif"), "seed {seed}: smoothed APE {} not at most 0.8x the EIF's {}", ape(&c, "smoothed"), ape(&c, "eif"));
+        assert!(sm_out <= 0.7 * eif_out, "seed {seed}: smoothed APE in the outages {sm_out} not at most 0.7x the EIF's {eif_out}");
+        assert_eq!(c.smoothed.stats.singular, 0);
 
         // The baselines. RTK fixed: the RTK-only track where the carrier was fixed, so without
         // the outages' 1 m class fixes: well below the whole track's error, and every epoch of
@@ -115,7 +132,7 @@ fn accuracy_goals_on_whole_loops_with_rtk_outages_and_each_sensor_missing() {
         let rtk_ape = ape(&c, "rtk_gps");
         let mut no_t265 = Inputs::load(&dir).unwrap();
         no_t265.t265.clear();
-        let c1 = fusion::compute(&no_t265, &params);
+        let c1 = fusion::compute(&no_t265, &params).unwrap();
         assert!(!c1.sources["t265"].available && c1.eif.stats.t265_displacement.applied == 0);
         eprintln!("seed {seed} without T265: EIF APE {:.3} m", ape(&c1, "eif"));
         assert!(ape(&c1, "eif") < rtk_ape, "without the T265 the EIF still beats RTK alone");
@@ -126,7 +143,7 @@ fn accuracy_goals_on_whole_loops_with_rtk_outages_and_each_sensor_missing() {
 
         let mut no_orientation = Inputs::load(&dir).unwrap();
         no_orientation.imu.iter_mut().for_each(|s| s.orientation = None);
-        let c2 = fusion::compute(&no_orientation, &params);
+        let c2 = fusion::compute(&no_orientation, &params).unwrap();
         assert_eq!(c2.eif.stats.imu_orientation.applied, 0);
         assert!(c2.eif.stats.yaw_from_motion_at_s.is_some(), "heading from the direction of travel");
         eprintln!("seed {seed} without IMU orientation: EIF APE {:.3} m (heading from motion at {:.1} s)", ape(&c2, "eif"), c2.eif.stats.yaw_from_motion_at_s.unwrap());
@@ -138,7 +155,7 @@ fn accuracy_goals_on_whole_loops_with_rtk_outages_and_each_sensor_missing() {
         let (a, b) = (t0 + 150_000_000_000, t0 + 190_000_000_000);
         gap.fixes.retain(|f| f.t_ns < a || f.t_ns > b);
         gap.vels.retain(|v| v.t_ns < a || v.t_ns > b);
-        let c3 = fusion::compute(&gap, &params);
+        let c3 = fusion::compute(&gap, &params).unwrap();
         let truth = c3.truth.as_ref().unwrap();
         let worst = c3.eif.traj.samples.iter().filter(|s| s.t_ns > a && s.t_ns < b).filter_map(|s| truth.interpolate(s.t_ns, 50_000_000).map(|g| (s.pose.translation - g.translation).norm())).fold(0.0, f64::max);
         eprintln!("seed {seed} with 40 s without GNSS: EIF APE {:.3} m, worst in the gap {worst:.3} m", ape(&c3, "eif"));
@@ -148,7 +165,7 @@ fn accuracy_goals_on_whole_loops_with_rtk_outages_and_each_sensor_missing() {
         let mut no_gnss = Inputs::load(&dir).unwrap();
         no_gnss.fixes.clear();
         no_gnss.vels.clear();
-        let c4 = fusion::compute(&no_gnss, &params);
+        let c4 = fusion::compute(&no_gnss, &params).unwrap();
         assert!(c4.origin.is_none() && c4.truth.is_none() && !c4.sources["rtk_gps"].available);
         let last = c4.eif.traj.samples.last().unwrap().pose.translation;
         assert!(c4.eif.traj.samples.len() > 10_000 && last.norm().is_finite());
@@ -226,7 +243,7 @@ fn bad_samples_are_rejected_and_counted_and_a_truncated_file_is_read_up_to_its_d
     let t265_span = span(&inp.t265.iter().map(|s| s.t_ns).collect::<Vec<_>>());
     assert!(t265_span > 15.0 && t265_span < 35.0, "the complete chunks before the cut are read ({t265_span} s)");
 
-    let c = fusion::compute(&inp, &EifParams::default());
+    let c = fusion::compute(&inp, &EifParams::default()).unwrap();
     let eif = c.sources["eif"].ape_rmse.unwrap();
     assert!(eif < 0.2, "the rejected samples do not spoil the estimate (APE {eif})");
     assert!(c.eif.traj.samples.iter().all(|s| s.pose.translation.norm().is_finite()));

@@ -76,10 +76,10 @@ pub(crate) fn demo(out: PathBuf, duration: f64, profile: SimProfile, seed: u64) 
     let fused = sensorbox::fusion::fuse(&session, &sensorbox::fusion::FuseOptions::default())?;
     println!("\nlocalization (sensorbox fuse):\n{}", fused.report.table());
     println!("report: {}", fused.out_dir.join("report.md").display());
-    // The map of what was recorded: fused poses when `sensorbox fuse` has run, else GNSS-only.
+    // The map of what was recorded: smoothed fused poses when `sensorbox fuse` has run, else GNSS-only.
     {
         use sensorbox::{mapping::build, reader::poses::PoseSource};
-        let poses = if session.join(sensorbox::reader::session::FUSED_TRAJECTORY_FILE).is_file() { PoseSource::Eif } else { PoseSource::RtkImu };
+        let poses = if session.join(sensorbox::reader::session::FUSED_TRAJECTORY_FILE).is_file() { PoseSource::Smoothed } else { PoseSource::RtkImu };
         let map_dir = session.join("map");
         let map_report = build::make_map(&session, &map_dir, &build::MapOptions { poses, ..Default::default() }, false)?;
         println!("\nmap ({} poses): {} voxels in {} (map.ply, map.las, map_rgb.png, map_grvi.png, map_elevation.png)", poses.as_str(), map_report.voxels, map_dir.display());

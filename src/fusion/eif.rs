@@ -128,6 +128,8 @@ impl Block {
 
 #[derive(Debug, Clone)]
 pub struct Eif {
+    /// The smoother's record of the forward pass ([`Eif::record`]), `None` when not smoothing.
+    pub tape: Option<super::rts::Tape>,
     pub params: EifParams,
     pub t_ns: i64,
     pub p: Vec3,
@@ -199,6 +201,20 @@ impl Eif {
             anchor: None,
             omega: Vec3::ZERO,
             params,
+            tape: None,
+        }
+    }
+
+    /// Starts recording the forward pass for the smoother (from the present state).
+    pub fn record(&mut self) {
+        self.tape = Some(super::rts::Tape::new(&self.cov));
+    }
+
+    /// Tells the smoother that the error states `rows` were just reset (their correlations
+    /// dropped, a new covariance set): a transition that forgets them.
+    pub fn note_reset(&mut self, rows: &[usize]) {
+        if let Some(t) = self.tape.as_mut() {
+            t.step(super::rts::Phi::reset(rows), &self.cov);
         }
     }
 
@@ -326,6 +342,11 @@ impl Eif {
         self.gnss_bias = self.gnss_bias.scale(decay_g);
         linalg::symmetrize(&mut np);
         self.cov = np;
+        if let Some(tape) = self.tape.as_mut() {
+            let mut diag = [0.0; N - 9];
+            diag.copy_from_slice(&d[9..]);
+            tape.step(super::rts::Phi { dense: phi, diag }, &self.cov);
+        }
     }
 
     fn gnss_tau(&self) -> f64 {
@@ -365,6 +386,9 @@ impl Eif {
                 for i in 0..N {
                     self.cov[i][i] += 1e-12 * tr.max(1e-12);
                 }
+                if let Some(t) = self.tape.as_mut() {
+                    t.update(&[0.0; N], &self.cov);
+                }
                 match linalg::cholesky(&self.cov) {
                     Some(l) => l,
                     None => return out.iter().map(|_| Update::Singular).collect(),
@@ -400,6 +424,9 @@ impl Eif {
         let dx = linalg::chol_solve(&lo, &xi);
         self.cov = linalg::chol_inverse(&lo);
         self.inject(&dx);
+        if let Some(t) = self.tape.as_mut() {
+            t.update(&dx, &self.cov);
+        }
         out
     }
 
@@ -477,6 +504,7 @@ impl Eif {
         self.cov[IGB][IGB] = var.x.max(1e-8);
         self.cov[IGB + 1][IGB + 1] = var.y.max(1e-8);
         self.cov[IGB + 2][IGB + 2] = var.z.max(1e-8);
+        self.note_reset(&[IGB, IGB + 1, IGB + 2]);
     }
 
     /// GNSS antenna position in `w` with its ENU covariance; `lever` = antenna in `sb`
@@ -581,6 +609,7 @@ impl Eif {
             }
         }
         self.block.r0 = r;
+        self.note_reset(&[ITH, ITH + 1, ITH + 2]);
     }
 
     /// Position, velocity and orientation 3x3 covariance blocks (orientation local).

@@ -6,6 +6,7 @@
 #![allow(clippy::needless_range_loop)]
 
 use std::collections::HashMap;
+use std::path::Path;
 
 use serde::Serialize;
 
@@ -16,6 +17,7 @@ use crate::reader::trajectory::{Trajectory, TrajectorySample};
 use super::eif::{Eif, EifParams, InitState, Update};
 use super::input::{Inputs, T265Sample};
 use super::linalg::{self, M3};
+use super::rts::{self, OutState, SmootherError, SmootherStats, Spill};
 
 /// Per measurement kind: applied, gated out, skipped.
 #[derive(Debug, Clone, Default, Serialize)]
@@ -96,6 +98,48 @@ pub fn run_eif(inp: &Inputs, origin: Option<&EnuFrame>, params: &EifParams) -> E
 
 /// The EIF over the sensors `use_` selects, the rest of the session ignored.
 pub fn run_eif_with(inp: &Inputs, origin: Option<&EnuFrame>, params: &EifParams, use_: Sensors) -> EifRun {
+    run(inp, origin, params, use_, None).expect("no scratch file, no I/O")
+}
+
+/// The smoothed trajectory (`/smoothed/odom`), in the causal track's form.
+#[derive(Debug, Clone)]
+pub struct SmoothedRun {
+    pub traj: Trajectory,
+    pub twist: Vec<(Vec3, [f64; 9])>,
+    pub stats: SmootherStats,
+}
+
+/// The EIF over every sensor (the causal track, exactly [`run_eif`]'s) and the fixed-interval
+/// RTS smoother over it (`rts`), the forward pass spilled to a scratch file in `scratch_dir`
+/// (removed before returning).
+pub fn run_eif_smoothed(inp: &Inputs, origin: Option<&EnuFrame>, params: &EifParams, scratch_dir: &Path) -> Result<(EifRun, SmoothedRun), SmootherError> {
+    run_smoothed_with(inp, origin, params, scratch_dir, rts::READ_BLOCK_RECORDS)
+}
+
+pub(crate) fn run_smoothed_with(inp: &Inputs, origin: Option<&EnuFrame>, params: &EifParams, scratch_dir: &Path, block: usize) -> Result<(EifRun, SmoothedRun), SmootherError> {
+    let mut spill = Spill::create(scratch_dir)?;
+    let causal = run(inp, origin, params, Sensors::ALL, Some(&mut spill))?;
+    let mut rev = Vec::with_capacity(causal.traj.samples.len());
+    let stats = spill.backward(block, rts::compose, |node, e, ps| {
+        if let Some(o) = &node.out {
+            rev.push(rts::smoothed_sample(o, e, ps));
+        }
+    })?;
+    drop(spill);
+    // In time order, one sample per time as the causal track keeps them (the first).
+    let (mut samples, mut twist) = (Vec::with_capacity(rev.len()), Vec::with_capacity(rev.len()));
+    for (s, w, vc) in rev.into_iter().rev() {
+        if samples.last().is_some_and(|l: &TrajectorySample| l.t_ns >= s.t_ns) {
+            continue;
+        }
+        samples.push(s);
+        twist.push((w, vc));
+    }
+    let traj = Trajectory { frame: "w".into(), child_frame: "sb".into(), samples };
+    Ok((causal, SmoothedRun { traj, twist, stats }))
+}
+
+fn run(inp: &Inputs, origin: Option<&EnuFrame>, params: &EifParams, use_: Sensors, mut spill: Option<&mut Spill>) -> Result<EifRun, SmootherError> {
     let lat = origin.map(|o| o.lat_deg).unwrap_or(45.0);
     let g = geodesy::normal_gravity(lat);
     let l = lat.to_radians();
@@ -140,6 +184,9 @@ pub fn run_eif_with(inp: &Inputs, origin: Option<&EnuFrame>, params: &EifParams,
     };
     let init = InitState { t_ns: t0, position: p0, velocity: Vec3::ZERO, orientation: q0, position_sigma: p_sigma, velocity_sigma: 0.5, tilt_sigma, yaw_sigma };
     let mut f = Eif::new(params.clone(), init, g, earth);
+    if spill.is_some() {
+        f.record();
+    }
     stats.start_ns = t0;
 
     let mut out = Vec::new();
@@ -158,7 +205,13 @@ pub fn run_eif_with(inp: &Inputs, origin: Option<&EnuFrame>, params: &EifParams,
     let ahrs_ns = (params.ahrs_interval_s * 1e9) as i64;
     let ahrs_inflation = (params.ahrs_correlation_s / params.ahrs_interval_s).max(1.0);
 
-    let emit = |f: &Eif, out: &mut Vec<TrajectorySample>, twist: &mut Vec<(Vec3, [f64; 9])>| {
+    // The covariance written is the present one (the pending block applied), and the instant is
+    // a node of the smoother's record, whose nominal state the smoother corrects.
+    let emit = |f: &mut Eif, out: &mut Vec<TrajectorySample>, twist: &mut Vec<(Vec3, [f64; 9])>| {
+        f.flush_block();
+        if let Some(t) = f.tape.as_mut() {
+            t.emit(OutState { t_ns: f.t_ns, p: f.p, v: f.v, q: f.q, omega: f.omega });
+        }
         let mut vc = [0.0; 9];
         for i in 0..3 {
             for j in 0..3 {
@@ -170,6 +223,9 @@ pub fn run_eif_with(inp: &Inputs, origin: Option<&EnuFrame>, params: &EifParams,
     };
 
     for &(t, ev) in &events {
+        if let (Some(sp), Some(tape)) = (spill.as_deref_mut(), f.tape.as_mut()) {
+            sp.drain(tape)?;
+        }
         if t < t0 {
             continue;
         }
@@ -189,7 +245,7 @@ pub fn run_eif_with(inp: &Inputs, origin: Option<&EnuFrame>, params: &EifParams,
                     }
                 }
                 if t >= next_out {
-                    emit(&f, &mut out, &mut twist);
+                    emit(&mut f, &mut out, &mut twist);
                     next_out += OUTPUT_PERIOD_NS * ((t - next_out) / OUTPUT_PERIOD_NS + 1);
                 }
             }
@@ -267,7 +323,10 @@ pub fn run_eif_with(inp: &Inputs, origin: Option<&EnuFrame>, params: &EifParams,
         }
     }
     f.flush_block();
-    emit(&f, &mut out, &mut twist);
+    emit(&mut f, &mut out, &mut twist);
+    if let (Some(sp), Some(tape)) = (spill, f.tape.take()) {
+        sp.push_all(&tape.finish())?;
+    }
     stats.final_accel_bias = f.ba.to_array();
     stats.final_gyro_bias_dph = f.bg.scale(3600.0f64.to_degrees()).to_array();
     stats.final_t265_scale = f.t265_scale;
@@ -282,7 +341,7 @@ pub fn run_eif_with(inp: &Inputs, origin: Option<&EnuFrame>, params: &EifParams,
         keep.push(s);
         tw.push(w);
     }
-    EifRun { traj: Trajectory { frame: "w".into(), child_frame: "sb".into(), samples: keep }, twist: tw, stats }
+    Ok(EifRun { traj: Trajectory { frame: "w".into(), child_frame: "sb".into(), samples: keep }, twist: tw, stats })
 }
 
 /// Noise (1-sigma per axis, m) of a T265 displacement of length `d` between two samples the
@@ -309,6 +368,7 @@ fn reinit_position(f: &mut Eif, p: Vec3, cov: &M3) {
         f.cov[IP + k][IP + k] = cov[k][k];
         f.cov[IV + k][IV + k] = 0.25;
     }
+    f.note_reset(&[IP, IP + 1, IP + 2, IV, IV + 1, IV + 2]);
     f.clear_anchor();
 }
 

@@ -43,6 +43,8 @@ pub enum FusionError {
     },
     #[error("{path}: drawing the report's plots: {reason}")]
     Plot { path: PathBuf, reason: String },
+    #[error("smoothing the fused trajectory: {0}")]
+    Smoother(#[from] super::rts::SmootherError),
 }
 
 #[derive(Debug, Clone, Copy)]

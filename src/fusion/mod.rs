@@ -7,6 +7,8 @@
 //! - [`params`]: the filter's noise model, `[fusion]` of `--config FILE` or built-in defaults.
 //! - [`eif_run`]: the filter run over the merged streams: the fused trajectory of `sb` in `w`
 //!   (and, with the T265 off, the GNSS + IMU baseline).
+//! - [`rts`]: the offline fixed-interval (Rauch-Tung-Striebel) smoother over that filter, its
+//!   forward pass spilled to a scratch file (`/smoothed/odom`, `sources.smoothed`).
 //! - [`tracks`]: the comparison tracks (RTK-GPS alone, its RTK-fixed epochs, T265 alone) and
 //!   the origin of `w`.
 //! - [`metrics`], [`report`], [`plot`], [`output`]: judging and writing.
@@ -20,6 +22,7 @@ pub mod output;
 pub mod params;
 pub mod plot;
 pub mod report;
+pub mod rts;
 pub mod tracks;
 #[cfg(test)]
 mod tests_appendix;
@@ -34,7 +37,7 @@ use crate::reader::trajectory::Trajectory;
 pub use eif::{EifParams, GnssRegime};
 pub use input::{FusionError, Inputs};
 use report::{Origin, Report, SourceReport, Used};
-use eif_run::EifRun;
+use eif_run::{EifRun, SmoothedRun};
 
 /// Folder (inside the session) for the report and the exchange files, unless `--out` is given.
 pub const FUSION_DIR: &str = "fusion";
@@ -69,6 +72,8 @@ pub struct FusionOutcome {
     pub out_dir: PathBuf,
     pub mcap: PathBuf,
     pub eif: EifRun,
+    /// The RTS smoother over `eif` (`/smoothed/odom`).
+    pub smoothed: SmoothedRun,
     pub rtk: Trajectory,
     pub t265: Trajectory,
     /// Ground truth in the fusion's `w`, when the session has it.
@@ -79,6 +84,8 @@ pub struct FusionOutcome {
 pub struct Computed {
     pub origin: Option<(crate::geodesy::EnuFrame, i64, GnssRegime)>,
     pub eif: EifRun,
+    /// The fixed-interval RTS smoother over `eif` (`sources.smoothed`).
+    pub smoothed: SmoothedRun,
     pub rtk: Trajectory,
     /// The RTK-only track at its carrier-fixed epochs only (`sources.rtk_fixed`).
     pub rtk_fixed: Trajectory,
@@ -93,10 +100,17 @@ pub struct Computed {
     pub truth_table1: Option<metrics::LoopMetrics>,
 }
 
-pub fn compute(inp: &Inputs, params: &EifParams) -> Computed {
+/// [`compute_in`] with the smoother's scratch file in the system's temporary folder.
+pub fn compute(inp: &Inputs, params: &EifParams) -> Result<Computed, FusionError> {
+    compute_in(inp, params, &std::env::temp_dir())
+}
+
+/// The fusion on loaded inputs; the smoother's scratch file goes into `scratch_dir` (and is
+/// removed before this returns).
+pub fn compute_in(inp: &Inputs, params: &EifParams, scratch_dir: &Path) -> Result<Computed, FusionError> {
     let origin = tracks::choose_origin(inp);
     let enu = origin.as_ref().map(|o| &o.0);
-    let eif = eif_run::run_eif(inp, enu, params);
+    let (eif, smoothed) = eif_run::run_eif_smoothed(inp, enu, params, scratch_dir)?;
     let gnss_imu = eif_run::run_eif_with(inp, enu, params, eif_run::Sensors::GNSS_IMU);
     let rtk = enu.map(|o| tracks::rtk_course_heading(inp, o)).unwrap_or_default();
     let start = inp
@@ -117,13 +131,13 @@ pub fn compute(inp: &Inputs, params: &EifParams) -> Computed {
     };
     let rtk_fixed = Trajectory::from_samples(&rtk.frame, &rtk.child_frame, rtk.samples.iter().filter(|s| regime_at(s.t_ns) == Some(GnssRegime::Fixed)).cloned().collect());
     let mut sources = BTreeMap::new();
-    for (name, traj) in [("rtk_gps", &rtk), ("rtk_fixed", &rtk_fixed), ("t265", &t265), ("gnss_imu", &gnss_imu.traj), ("eif", &eif.traj)] {
+    for (name, traj) in [("rtk_gps", &rtk), ("rtk_fixed", &rtk_fixed), ("t265", &t265), ("gnss_imu", &gnss_imu.traj), ("eif", &eif.traj), ("smoothed", &smoothed.traj)] {
         let tm = truth.as_ref().map(|g| metrics::truth_metrics(traj, g, &regime_at));
         sources.insert(name.to_string(), SourceReport::new(traj, tm));
     }
-    for (name, run) in [("eif", &eif), ("gnss_imu", &gnss_imu)] {
+    for (name, traj) in [("eif", &eif.traj), ("gnss_imu", &gnss_imu.traj), ("smoothed", &smoothed.traj)] {
         if let (Some(g), Some(r)) = (&truth, sources.get_mut(name)) {
-            r.nees_position = Some(metrics::position_nees(&run.traj, g, 10_000_000_000).0);
+            r.nees_position = Some(metrics::position_nees(traj, g, 10_000_000_000).0);
         }
     }
     let truth_table1 = truth.as_ref().and_then(|g| {
@@ -131,7 +145,7 @@ pub fn compute(inp: &Inputs, params: &EifParams) -> Computed {
         let within: Vec<_> = g.samples.iter().filter(|s| s.t_ns >= a && s.t_ns <= b).cloned().collect();
         metrics::loop_metrics(&Trajectory::from_samples("w", "sb", within))
     });
-    Computed { origin, eif, rtk, rtk_fixed, t265, gnss_imu, truth, sources, regimes, truth_table1 }
+    Ok(Computed { origin, eif, smoothed, rtk, rtk_fixed, t265, gnss_imu, truth, sources, regimes, truth_table1 })
 }
 
 /// Reads a session, fuses it, writes `SESSION/eif.mcap` and the report files.
@@ -140,15 +154,17 @@ pub fn fuse(session: &Path, opts: &FuseOptions) -> Result<FusionOutcome, FusionE
     let inp = Inputs::load(session)?;
     let read_s = t_read.elapsed().as_secs_f64();
     let t_fuse = Instant::now();
-    let c = compute(&inp, &opts.params);
+    // The scratch file beside the output it serves (removed when the smoother is done).
+    let c = compute_in(&inp, &opts.params, session)?;
     let fuse_s = t_fuse.elapsed().as_secs_f64();
     let enu = c.origin.as_ref().map(|o| &o.0);
 
     let t_write = Instant::now();
-    let mcap = output::write_mcap(session, &c.eif.traj, &c.eif.twist, enu, &inp.frames)?;
+    let tracks = [output::Track { topic: output::FUSED_TOPIC, traj: &c.eif.traj, twist: &c.eif.twist }, output::Track { topic: output::SMOOTHED_TOPIC, traj: &c.smoothed.traj, twist: &c.smoothed.twist }];
+    let mcap = output::write_mcap(session, &tracks, enu, &inp.frames)?;
     let out_dir = opts.out.clone().unwrap_or_else(|| session.join(FUSION_DIR));
     std::fs::create_dir_all(&out_dir).map_err(|source| FusionError::Io { path: out_dir.clone(), what: "creating the output folder".into(), source })?;
-    for (name, traj) in [("eif", &c.eif.traj), ("rtk_gps", &c.rtk), ("t265", &c.t265), ("gnss_imu", &c.gnss_imu.traj)] {
+    for (name, traj) in [("eif", &c.eif.traj), ("smoothed", &c.smoothed.traj), ("rtk_gps", &c.rtk), ("t265", &c.t265), ("gnss_imu", &c.gnss_imu.traj)] {
         if traj.is_empty() {
             continue;
         }
@@ -158,6 +174,7 @@ pub fn fuse(session: &Path, opts: &FuseOptions) -> Result<FusionOutcome, FusionE
             // KML colours are aabbggrr.
             let colour = match name {
                 "eif" => "ff2828dc",
+                "smoothed" => "ff28b428",
                 "rtk_gps" => "ffdc5028",
                 "gnss_imu" => "ff8c008c",
                 _ => "ff0096f0",
@@ -167,7 +184,7 @@ pub fn fuse(session: &Path, opts: &FuseOptions) -> Result<FusionOutcome, FusionE
         }
     }
     let t0 = c.eif.stats.start_ns;
-    report::plots(&out_dir, &c.rtk, &c.t265, &c.eif.traj, c.truth.as_ref(), &c.regimes, t0)
+    report::plots(&out_dir, &c.rtk, &c.t265, &c.eif.traj, &c.smoothed.traj, c.truth.as_ref(), &c.regimes, t0)
         .map_err(|reason| FusionError::Plot { path: out_dir.clone(), reason })?;
     let write_s = t_write.elapsed().as_secs_f64();
 
@@ -176,7 +193,7 @@ pub fn fuse(session: &Path, opts: &FuseOptions) -> Result<FusionOutcome, FusionE
     output::write_file(&out_dir.join("report.json"), json.as_bytes())?;
     output::write_file(&out_dir.join("report.md"), report.markdown().as_bytes())?;
     tracing::info!(session = %session.display(), out = %out_dir.display(), read_s, fuse_s, write_s, "fusion done");
-    Ok(FusionOutcome { report, out_dir, mcap, eif: c.eif, rtk: c.rtk, t265: c.t265, truth: c.truth })
+    Ok(FusionOutcome { report, out_dir, mcap, eif: c.eif, smoothed: c.smoothed, rtk: c.rtk, t265: c.t265, truth: c.truth })
 }
 
 fn build_report(session: &Path, inp: &Inputs, c: &Computed, opts: &FuseOptions, timing: [(&str, f64); 3]) -> Report {
@@ -229,6 +246,7 @@ fn build_report(session: &Path, inp: &Inputs, c: &Computed, opts: &FuseOptions, 
         streams: inp.counts.clone(),
         damaged_files: inp.losses.iter().map(|(p, why)| format!("{}: {why}", p.display())).collect(),
         eif: c.eif.stats.clone(),
+        smoother: c.smoothed.stats.clone(),
         rtk_time_s,
         notes,
         params: opts.params.clone(),

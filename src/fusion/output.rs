@@ -1,7 +1,8 @@
-//! Files the fusion writes: the fused trajectory as a ROS 2 MCAP file in the session
-//! (`eif.mcap`: `/eif/odom` nav_msgs/Odometry of `sb` in `w` with covariance, `/eif/origin` the
-//! geodetic origin of `w` as a NavSatFix, and the session's `/tf_static`), and for people and
-//! tools: TUM (evo), CSV, KML (Google Earth) and GeoJSON per source.
+//! Files the fusion writes: the fused trajectories as a ROS 2 MCAP file in the session
+//! (`eif.mcap`: `/eif/odom` the causal filter and `/smoothed/odom` the smoother, each
+//! nav_msgs/Odometry of `sb` in `w` with covariance, `/eif/origin` the geodetic origin of `w` as
+//! a NavSatFix, and the session's `/tf_static`), and for people and tools: TUM (evo), CSV, KML
+//! (Google Earth) and GeoJSON per source.
 
 // Index loops are the clearest way to write small dense linear algebra.
 #![allow(clippy::needless_range_loop)]
@@ -11,7 +12,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use crate::geodesy::EnuFrame;
-use crate::reader::session::{FUSED_TRAJECTORY_FILE, FUSED_TRAJECTORY_TOPIC};
+use crate::reader::session::{FUSED_TRAJECTORY_FILE, FUSED_TRAJECTORY_TOPIC, SMOOTHED_TRAJECTORY_TOPIC};
 use crate::reader::trajectory::Trajectory;
 use crate::sample::*;
 use crate::session::ros2::encode::StaticTransform;
@@ -22,6 +23,16 @@ use super::input::FusionError;
 
 /// Topic of the geodetic origin of `w` in `eif.mcap`.
 pub const ORIGIN_TOPIC: &str = crate::reader::session::FUSED_ORIGIN_TOPIC;
+pub const FUSED_TOPIC: &str = FUSED_TRAJECTORY_TOPIC;
+pub const SMOOTHED_TOPIC: &str = SMOOTHED_TRAJECTORY_TOPIC;
+
+/// One trajectory of `eif.mcap`: its topic, poses, and per pose the angular rate in `sb` and the
+/// velocity covariance in `w` (row-major 3x3).
+pub struct Track<'a> {
+    pub topic: &'static str,
+    pub traj: &'a Trajectory,
+    pub twist: &'a [(crate::geom::Vec3, [f64; 9])],
+}
 
 fn io(path: &Path, what: &str) -> impl FnOnce(std::io::Error) -> FusionError {
     let path = path.to_path_buf();
@@ -31,7 +42,7 @@ fn io(path: &Path, what: &str) -> impl FnOnce(std::io::Error) -> FusionError {
 
 /// Writes `eif.mcap` into `session` (through a temporary folder, renamed when finished, so a
 /// reader never sees half a file).
-pub fn write_mcap(session: &Path, traj: &Trajectory, twist: &[(crate::geom::Vec3, [f64; 9])], origin: Option<&EnuFrame>, frames: &[StaticTransform]) -> Result<PathBuf, FusionError> {
+pub fn write_mcap(session: &Path, tracks: &[Track<'_>], origin: Option<&EnuFrame>, frames: &[StaticTransform]) -> Result<PathBuf, FusionError> {
     let device = FUSED_TRAJECTORY_FILE.trim_end_matches(".mcap");
     let tmp = session.join(format!(".{device}.tmp"));
     let target = session.join(FUSED_TRAJECTORY_FILE);
@@ -40,14 +51,12 @@ pub fn write_mcap(session: &Path, traj: &Trajectory, twist: &[(crate::geom::Vec3
         std::fs::remove_dir_all(&tmp).map_err(io(&tmp, "removing a stale temporary folder"))?;
     }
     std::fs::create_dir_all(&tmp).map_err(io(&tmp, "creating a temporary folder"))?;
-    let streams = vec![
-        StreamDef::new(FUSED_TRAJECTORY_TOPIC, "nav_msgs/msg/Odometry", Qos::Reliable),
-        StreamDef::new(ORIGIN_TOPIC, "sensor_msgs/msg/NavSatFix", Qos::Latched),
-    ];
+    let mut streams: Vec<StreamDef> = tracks.iter().map(|t| StreamDef::new(t.topic, "nav_msgs/msg/Odometry", Qos::Reliable)).collect();
+    streams.push(StreamDef::new(ORIGIN_TOPIC, "sensor_msgs/msg/NavSatFix", Qos::Latched));
     let mut w = DeviceWriter::create(&tmp, device, WriterOptions::default(), streams, frames.to_vec()).map_err(werr)?;
     let w_frame: Arc<str> = Arc::from("w");
     let sb: Arc<str> = Arc::from("sb");
-    let first_t = traj.samples.first().map(|s| s.t_ns).unwrap_or(0);
+    let first_t = tracks.iter().filter_map(|t| t.traj.samples.first()).map(|s| s.t_ns).min().unwrap_or(0);
     let sample = |topic: &str, seq: u64, t: i64, payload: Payload| Sample {
         stream: StreamId::new(topic),
         seq,
@@ -74,7 +83,12 @@ pub fn write_mcap(session: &Path, traj: &Trajectory, twist: &[(crate::geom::Vec3
         };
         w.write(&sample(ORIGIN_TOPIC, 0, first_t, Payload::Fix(fix))).map_err(werr)?;
     }
-    for (k, (s, (omega, vc))) in traj.samples.iter().zip(twist).enumerate() {
+    // Both tracks interleaved by time, as a recorder would have written them.
+    let mut order: Vec<(i64, usize, usize)> = tracks.iter().enumerate().flat_map(|(ti, t)| t.traj.samples.iter().enumerate().map(move |(k, s)| (s.t_ns, ti, k))).collect();
+    order.sort_unstable();
+    for (_, ti, k) in order {
+        let Track { topic, traj, twist } = &tracks[ti];
+        let (s, (omega, vc)) = (&traj.samples[k], &twist[k]);
         // Twist in the child frame (nav_msgs/Odometry): velocity covariance rotated into `sb`.
         let r = s.pose.rotation.to_matrix();
         let mut twist_cov = [0.0; 36];
@@ -99,7 +113,7 @@ pub fn write_mcap(session: &Path, traj: &Trajectory, twist: &[(crate::geom::Vec3
             angular_velocity: *omega,
             twist_cov,
         };
-        w.write(&sample(FUSED_TRAJECTORY_TOPIC, k as u64, s.t_ns, Payload::Odometry(odo))).map_err(werr)?;
+        w.write(&sample(topic, k as u64, s.t_ns, Payload::Odometry(odo))).map_err(werr)?;
     }
     w.finish().map_err(werr)?;
     std::fs::rename(tmp.join(FUSED_TRAJECTORY_FILE), &target).map_err(io(&target, "moving the finished file into the session"))?;

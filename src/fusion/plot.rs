@@ -12,6 +12,7 @@ pub const RED: Rgb = [220, 40, 40];
 pub const BLUE: Rgb = [40, 80, 220];
 pub const GREEN: Rgb = [20, 150, 60];
 pub const ORANGE: Rgb = [240, 150, 0];
+pub const PURPLE: Rgb = [140, 0, 140];
 
 pub struct Canvas {
     pub w: usize,

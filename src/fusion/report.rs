@@ -15,6 +15,7 @@ use super::input::StreamCount;
 use super::metrics::{LoopMetrics, Nees, TruthMetrics};
 use super::plot::{self, Series};
 use super::eif_run::EifStats;
+use super::rts::SmootherStats;
 
 /// One source's row. `D`, `D_EN`, `D_U`, `sigma_U` always (metres); `ape_rmse`, `rpe_rmse`
 /// (and the rest) with ground truth.
@@ -90,6 +91,8 @@ pub struct Report {
     pub rejected_total: u64,
     pub damaged_files: Vec<String>,
     pub eif: EifStats,
+    /// The RTS smoother's forward-pass record (nodes, scratch size, memory bound).
+    pub smoother: SmootherStats,
     pub rtk_time_s: BTreeMap<String, f64>,
     pub notes: Vec<String>,
     pub params: EifParams,
@@ -98,7 +101,7 @@ pub struct Report {
     pub timing_s: BTreeMap<String, f64>,
 }
 
-const ORDER: [(&str, &str); 5] = [("rtk_gps", "RTK-GPS"), ("rtk_fixed", "RTK fixed"), ("t265", "T265"), ("gnss_imu", "GNSS+IMU"), ("eif", "EIF")];
+const ORDER: [(&str, &str); 6] = [("rtk_gps", "RTK-GPS"), ("rtk_fixed", "RTK fixed"), ("t265", "T265"), ("gnss_imu", "GNSS+IMU"), ("eif", "EIF"), ("smoothed", "Smoothed")];
 
 fn f3(x: Option<f64>) -> String {
     x.map(|v| format!("{v:.3}")).unwrap_or_else(|| "-".into())
@@ -144,9 +147,9 @@ impl Report {
             }
             None => s.push_str("No GNSS: `w` is the level frame where the box started (no geodetic outputs).\n\n"),
         }
-        s.push_str("## Table 1 metrics\n\nD, D_EN, D_U: distance between the first and last position of the closed loop (3-D, east-north, up); sigma_U: standard deviation of the altitude along the path. With ground truth: APE (absolute position error, no alignment) and RPE (error of the displacement over 1 s). RTK fixed: the RTK-GPS track at its carrier-fixed epochs only; GNSS+IMU: the EIF with the T265 updates off.\n\n");
+        s.push_str("## Table 1 metrics\n\nD, D_EN, D_U: distance between the first and last position of the closed loop (3-D, east-north, up); sigma_U: standard deviation of the altitude along the path. With ground truth: APE (absolute position error, no alignment) and RPE (error of the displacement over 1 s). RTK fixed: the RTK-GPS track at its carrier-fixed epochs only; GNSS+IMU: the EIF with the T265 updates off; Smoothed: the fixed-interval (RTS) smoother over the EIF, every measurement of the session behind each pose.\n\n");
         s.push_str(&self.table());
-        for (k, name) in [("eif", "EIF"), ("gnss_imu", "GNSS+IMU")] {
+        for (k, name) in [("eif", "EIF"), ("smoothed", "Smoothed"), ("gnss_imu", "GNSS+IMU")] {
             let Some(n) = self.sources.get(k).and_then(|r| r.nees_position.as_ref()) else { continue };
             let _ = writeln!(
                 s,
@@ -220,13 +223,15 @@ impl Report {
 }
 
 /// The three plots of the report.
-pub fn plots(dir: &Path, rtk: &Trajectory, t265: &Trajectory, eif: &Trajectory, truth: Option<&Trajectory>, regimes: &[(i64, GnssRegime)], t0: i64) -> Result<(), String> {
+#[allow(clippy::too_many_arguments)]
+pub fn plots(dir: &Path, rtk: &Trajectory, t265: &Trajectory, eif: &Trajectory, smoothed: &Trajectory, truth: Option<&Trajectory>, regimes: &[(i64, GnssRegime)], t0: i64) -> Result<(), String> {
     let en = |t: &Trajectory| t.samples.iter().map(|s| (s.pose.translation.x, s.pose.translation.y)).collect::<Vec<_>>();
     let tu = |t: &Trajectory| t.samples.iter().map(|s| ((s.t_ns - t0) as f64 * 1e-9, s.pose.translation.z)).collect::<Vec<_>>();
     let mut series = vec![
         Series { name: "RTK-GPS", colour: plot::BLUE, points: en(rtk) },
         Series { name: "T265", colour: plot::ORANGE, points: en(t265) },
         Series { name: "EIF", colour: plot::RED, points: en(eif) },
+        Series { name: "SMOOTHED", colour: plot::PURPLE, points: en(smoothed) },
     ];
     if let Some(g) = truth {
         series.push(Series { name: "TRUTH", colour: plot::GREEN, points: en(g) });
@@ -236,6 +241,7 @@ pub fn plots(dir: &Path, rtk: &Trajectory, t265: &Trajectory, eif: &Trajectory, 
         Series { name: "RTK-GPS", colour: plot::BLUE, points: tu(rtk) },
         Series { name: "T265", colour: plot::ORANGE, points: tu(t265) },
         Series { name: "EIF", colour: plot::RED, points: tu(eif) },
+        Series { name: "SMOOTHED", colour: plot::PURPLE, points: tu(smoothed) },
     ];
     if let Some(g) = truth {
         series.push(Series { name: "TRUTH", colour: plot::GREEN, points: tu(g) });

@@ -68,7 +68,7 @@ impl Default for MapOptions {
             max_range_m: 3.0,
             every: 1,
             pixel_stride: 1,
-            poses: PoseSource::Eif,
+            poses: PoseSource::Smoothed,
             memory_budget: grid_budget_for(DEFAULT_MEMORY),
             batch_points: 8 << 20,
             spill_dir: None,
@@ -225,14 +225,14 @@ pub fn build_map(dir: &Path, opts: &MapOptions, pcd: bool) -> Result<(FinishedGr
     // Depth frames the session holds (the manifest's counts; 0 when a crash left them out,
     // and then the disk is only checked by the writes themselves).
     let total_frames: u64 = cams.iter().map(|c| session.manifest.streams.get(&c.depth_topic).map_or(0, |s| s.messages)).sum::<u64>() / opts.every.max(1) as u64;
-    info!(session = %dir.display(), poses = opts.poses.as_str(), path_m = format!("{path_length:.1}"), cameras = cams.len(), depth_frames = total_frames, "mapping");
+    info!(session = %dir.display(), poses = poses.source.as_str(), path_m = format!("{path_length:.1}"), cameras = cams.len(), depth_frames = total_frames, "mapping");
     let mut grid = VoxelGrid::new(opts.voxel_m, opts.batch_points, opts.memory_budget)?;
     if let Some(d) = &opts.spill_dir {
         grid = grid.spill_to(d)?;
     }
     let mut report = MapReport {
         session: dir.to_path_buf(),
-        poses: opts.poses.as_str().into(),
+        poses: poses.source.as_str().into(),
         enu_origin: [poses.origin.lat_deg, poses.origin.lon_deg, poses.origin.height_m],
         voxel_m: opts.voxel_m,
         range_m: [opts.min_range_m, opts.max_range_m],

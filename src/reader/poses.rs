@@ -3,8 +3,12 @@
 //! the reader stage shares for both (fusion, sync/export, map).
 //!
 //! Sources ([`PoseSource`], spelled as on the command line):
-//! * `eif`: the fused trajectory `sensorbox fuse` writes (`eif.mcap`, `/eif/odom`), in the `w`
-//!   of its `/eif/origin`.
+//! * `smoothed`: the fixed-interval (RTS) smoothed trajectory `sensorbox fuse` writes beside the
+//!   causal one (`eif.mcap`, `/smoothed/odom`), in the same `w`: every pose informed by the
+//!   whole session. The default of `map` (and of `export`'s world poses). A session fused before
+//!   the smoother has none: `load` then says so in a log line and returns the `eif` poses.
+//! * `eif`: the causal fused trajectory `sensorbox fuse` writes (`eif.mcap`, `/eif/odom`), in
+//!   the `w` of its `/eif/origin`: the paper's filter, each pose from the data up to its time.
 //! * `rtk-imu`: GNSS position with IMU orientation, no fusion (the paper's Fig. 16(a)): the
 //!   antenna position of each `/gnss/fix` (whatever its RTK state) moved to `sb` through the
 //!   lever arm of the manifest, with the orientation the IMU reports (`/imu/data`, ENU), at the
@@ -13,9 +17,6 @@
 //!   heading along the course over ground, at the fixes' rate; see `fusion::tracks`.)
 //! * `ground-truth`: the simulator's `/ground_truth/odom` (simulated sessions only), in the
 //!   simulator's `w` ([`sim_origin`]).
-//!
-//! A further source (a smoothed trajectory) is one more variant, one more name and one more
-//! arm of [`load`].
 //!
 //! The origin rule ([`gnss_origin`]): the first fix with RTK (float or fixed), else the first
 //! fix. The fusion anchors `w` there and writes it as `/eif/origin`; `rtk-imu` anchors there too,
@@ -29,7 +30,7 @@ use crate::geodesy::EnuFrame;
 use crate::geom::{Pose, Quat, Vec3};
 use crate::reader::camera::{frame_pose, FramePoseError};
 use crate::sample::CarrierSolution;
-use crate::reader::session::{ReadLosses, ReaderError, SessionReader, FUSED_ORIGIN_TOPIC, FUSED_TRAJECTORY_FILE, FUSED_TRAJECTORY_TOPIC};
+use crate::reader::session::{ReadLosses, ReaderError, SessionReader, FUSED_ORIGIN_TOPIC, FUSED_TRAJECTORY_FILE, FUSED_TRAJECTORY_TOPIC, SMOOTHED_TRAJECTORY_TOPIC};
 use crate::reader::trajectory::{Trajectory, TrajectorySample};
 use crate::session::manifest::Manifest;
 use crate::session::ros2::decode;
@@ -58,7 +59,9 @@ pub enum PoseError {
 /// Where the box poses come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum PoseSource {
-    /// The fused EIF trajectory (`sensorbox fuse`).
+    /// The RTS-smoothed trajectory (`sensorbox fuse`), else (older sessions) the EIF's.
+    Smoothed,
+    /// The causal fused EIF trajectory (`sensorbox fuse`).
     Eif,
     /// GNSS position through the lever arm, IMU orientation (no fusion).
     RtkImu,
@@ -67,10 +70,11 @@ pub enum PoseSource {
 }
 
 impl PoseSource {
-    pub const ALL: [PoseSource; 3] = [PoseSource::Eif, PoseSource::RtkImu, PoseSource::GroundTruth];
+    pub const ALL: [PoseSource; 4] = [PoseSource::Smoothed, PoseSource::Eif, PoseSource::RtkImu, PoseSource::GroundTruth];
 
     pub fn as_str(self) -> &'static str {
         match self {
+            PoseSource::Smoothed => "smoothed",
             PoseSource::Eif => "eif",
             PoseSource::RtkImu => "rtk-imu",
             PoseSource::GroundTruth => "ground-truth",
@@ -83,7 +87,7 @@ const DEPRECATED_NAMES: [(&str, PoseSource); 2] = [("rtk", PoseSource::RtkImu), 
 
 /// A source name that is not one.
 #[derive(Debug, thiserror::Error)]
-#[error("unknown pose source {0:?} (sources: eif, rtk-imu, ground-truth)")]
+#[error("unknown pose source {0:?} (sources: smoothed, eif, rtk-imu, ground-truth)")]
 pub struct UnknownPoseSource(pub String);
 
 impl FromStr for PoseSource {
@@ -214,11 +218,21 @@ impl BoxPoses {
 /// Loads the poses of `source` from a session.
 pub fn load(session: &SessionReader, source: PoseSource) -> Result<BoxPoses, PoseError> {
     let poses = match source {
-        PoseSource::Eif => {
+        PoseSource::Smoothed | PoseSource::Eif => {
             if !session.dir.join(FUSED_TRAJECTORY_FILE).is_file() {
                 return Err(PoseError::NoTrajectory { session: session.dir.clone() });
             }
-            let trajectory = Trajectory::load_odometry(session, FUSED_TRAJECTORY_TOPIC)?;
+            let (source, trajectory) = match source {
+                PoseSource::Smoothed => match Trajectory::load_odometry(session, SMOOTHED_TRAJECTORY_TOPIC) {
+                    Ok(t) => (source, t),
+                    Err(ReaderError::NoSuchTopic { .. }) => {
+                        tracing::warn!(session = %session.dir.display(), "{FUSED_TRAJECTORY_FILE} has no smoothed track {SMOOTHED_TRAJECTORY_TOPIC} (fused before the smoother; run `sensorbox fuse` again for it): using the causal {FUSED_TRAJECTORY_TOPIC} poses");
+                        (PoseSource::Eif, Trajectory::load_odometry(session, FUSED_TRAJECTORY_TOPIC)?)
+                    }
+                    Err(e) => return Err(e.into()),
+                },
+                _ => (source, Trajectory::load_odometry(session, FUSED_TRAJECTORY_TOPIC)?),
+            };
             let origin = match fused_origin(session)? {
                 Some(o) => o,
                 None => origin_of_fixes(session, &read_fixes(session)?)?,
@@ -408,6 +422,7 @@ mod tests {
         }
         assert_eq!("ground_truth".parse::<PoseSource>().unwrap(), PoseSource::GroundTruth);
         assert_eq!("rtk".parse::<PoseSource>().unwrap(), PoseSource::RtkImu);
+        assert_eq!("smoothed".parse::<PoseSource>().unwrap(), PoseSource::Smoothed);
         assert!("gps".parse::<PoseSource>().is_err());
     }
 

@@ -15,6 +15,9 @@ use crate::session::ros2::cdr::CdrError;
 pub const FUSED_TRAJECTORY_FILE: &str = "eif.mcap";
 /// Topic of the fused trajectory: `nav_msgs/Odometry` of `sb` in `w`.
 pub const FUSED_TRAJECTORY_TOPIC: &str = crate::session::topics::EIF_ODOM;
+/// Topic of the smoothed trajectory in the same file (`nav_msgs/Odometry` of `sb` in `w`;
+/// absent in sessions fused before the smoother).
+pub const SMOOTHED_TRAJECTORY_TOPIC: &str = crate::session::topics::SMOOTHED_ODOM;
 /// Topic of the geodetic origin of `w` in the fused trajectory file (`sensor_msgs/NavSatFix`,
 /// one message): what every georeferenced output of the reader stage anchors to.
 pub const FUSED_ORIGIN_TOPIC: &str = crate::session::topics::EIF_ORIGIN;

@@ -28,6 +28,9 @@ pub const GNSS_RTCM: &str = "/gnss/rtcm";
 pub const GROUND_TRUTH_ODOM: &str = "/ground_truth/odom";
 /// The fused pose of `sb` in `w` written by `sensorbox fuse` (`nav_msgs/Odometry`).
 pub const EIF_ODOM: &str = "/eif/odom";
+/// The fixed-interval smoothed pose of `sb` in `w` written by `sensorbox fuse` beside
+/// [`EIF_ODOM`], same rate, frames and covariance convention (`nav_msgs/Odometry`).
+pub const SMOOTHED_ODOM: &str = "/smoothed/odom";
 /// The geodetic origin of `w` (`sensor_msgs/NavSatFix`).
 pub const EIF_ORIGIN: &str = "/eif/origin";
 /// The static transform tree.

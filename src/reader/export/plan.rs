@@ -155,7 +155,9 @@ pub(super) fn world_trajectory(session: &SessionReader, sync: &SyncResult, opts:
         Some(name) => Some(sync.trajectories.iter().position(|t| t.name == name).ok_or_else(|| ExportError::NoWorldTrajectory {
             reason: format!("no trajectory {name:?} (trajectories: {})", sync.trajectories.iter().map(|t| t.name.as_str()).collect::<Vec<_>>().join(", ")),
         })?),
-        None => [PoseSource::Eif.as_str(), PoseSource::GroundTruth.as_str()].iter().find_map(|n| sync.trajectories.iter().position(|t| t.name == *n)),
+        // The smoothed poses, else (a session fused before the smoother: said by the sync's log
+        // line) the causal ones, else the simulator's truth.
+        None => [PoseSource::Smoothed.as_str(), PoseSource::Eif.as_str(), PoseSource::GroundTruth.as_str()].iter().find_map(|n| sync.trajectories.iter().position(|t| t.name == *n)),
     };
     let Some(i) = pick else { return Ok(None) };
     let t = &sync.trajectories[i].trajectory;

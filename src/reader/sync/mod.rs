@@ -35,7 +35,7 @@ use clock::{fit_clock, median_period, SeqUnwrap};
 pub use summary::{DeviceClockSummary, PoseSummary, StreamSummary, SyncSummary, CLOCK_MODEL};
 
 use crate::geom::Pose;
-use crate::reader::session::{ReaderError, SessionReader, FUSED_TRAJECTORY_FILE, FUSED_TRAJECTORY_TOPIC};
+use crate::reader::session::{ReaderError, SessionReader, FUSED_TRAJECTORY_FILE, FUSED_TRAJECTORY_TOPIC, SMOOTHED_TRAJECTORY_TOPIC};
 use crate::reader::poses::{PoseSource, TRUTH_TOPIC};
 use crate::reader::trajectory::Trajectory;
 use crate::session::ros2::decode;
@@ -303,8 +303,9 @@ pub fn synchronise(session: &SessionReader, opts: &SyncOptions) -> Result<SyncRe
     Ok(SyncResult { session_dir: session.dir.clone(), reference, increment, streams, tolerances_ns, trajectories, sets, missing_streams, losses })
 }
 
-/// The session's trajectories: T265 odometry, the fused `eif.mcap` when present, simulated
-/// ground truth. A source the session does not have is left out.
+/// The session's trajectories: T265 odometry, the fused `eif.mcap` when present (the causal
+/// `eif` and the smoothed `smoothed`), simulated ground truth. A source the session does not
+/// have is left out (an `eif.mcap` from before the smoother has no `smoothed`: said in a log line).
 pub fn load_trajectories(session: &SessionReader) -> Result<Vec<NamedTrajectory>, SyncError> {
     let mut out = Vec::new();
     let mut sources: Vec<(&str, &str)> = Vec::new();
@@ -315,11 +316,15 @@ pub fn load_trajectories(session: &SessionReader) -> Result<Vec<NamedTrajectory>
         }
     }
     if session.dir.join(FUSED_TRAJECTORY_FILE).is_file() {
-        sources.push(("eif", FUSED_TRAJECTORY_TOPIC));
+        sources.push((PoseSource::Eif.as_str(), FUSED_TRAJECTORY_TOPIC));
+        sources.push((PoseSource::Smoothed.as_str(), SMOOTHED_TRAJECTORY_TOPIC));
     }
     for (name, topic) in sources {
         match Trajectory::load_odometry_partial(session, topic, true) {
             Ok(t) if !t.is_empty() => out.push(NamedTrajectory { name: name.into(), topic: topic.into(), trajectory: t }),
+            Err(ReaderError::NoSuchTopic { .. }) if topic == SMOOTHED_TRAJECTORY_TOPIC => {
+                tracing::warn!("{FUSED_TRAJECTORY_FILE} has no smoothed track {topic} (fused before the smoother; run `sensorbox fuse` again for it): the causal eif poses only")
+            }
             Ok(_) | Err(ReaderError::NoSuchTopic { .. }) => tracing::warn!("{topic}: no poses in the files"),
             Err(e) => return Err(e.into()),
         }
