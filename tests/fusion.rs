@@ -268,7 +268,7 @@ fn fuse_end_to_end_without_a_t265_and_refuses_a_session_without_an_imu() {
     let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let on_disk: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("report.json")).unwrap()).unwrap();
     assert_eq!(r["sources"], on_disk["sources"]);
-    for src in ["rtk_gps", "rtk_fixed", "gnss_imu", "eif"] {
+    for src in ["rtk_gps", "rtk_fixed", "gnss_imu", "eif", "smoothed"] {
         for key in ["D", "D_EN", "D_U", "sigma_U", "ape_rmse", "rpe_rmse"] {
             assert!(r["sources"][src][key].as_f64().is_some_and(f64::is_finite), "sources.{src}.{key}");
         }
@@ -283,20 +283,62 @@ fn fuse_end_to_end_without_a_t265_and_refuses_a_session_without_an_imu() {
     assert_eq!(r["used"]["imu_orientation"], true);
     assert!(r["notes"].as_array().unwrap().iter().any(|n| n.as_str().unwrap().contains("no T265")));
     assert!((r["enu_origin"]["lat_deg"].as_f64().unwrap() - 40.4545).abs() < 0.01);
-    for f in ["report.md", "tracks_en.png", "altitude.png", "rtk_state.png", "eif.tum", "eif.csv", "eif.kml", "rtk_gps.kml", "eif.geojson", "rtk_gps.geojson"] {
+    // The smoothed source has the same keys as the causal one (NEES too).
+    let keys = |v: &serde_json::Value| v.as_object().unwrap().keys().cloned().collect::<Vec<_>>();
+    assert_eq!(keys(&r["sources"]["smoothed"]), keys(&r["sources"]["eif"]));
+    assert!(r["sources"]["smoothed"]["ape_rmse"].as_f64().unwrap() < r["sources"]["eif"]["ape_rmse"].as_f64().unwrap());
+    assert!(r["smoother"]["nodes"].as_u64().unwrap() > 3000 && r["smoother"]["singular"] == 0);
+    assert!(!std::fs::read_dir(&dir).unwrap().any(|e| e.unwrap().file_name().to_string_lossy().starts_with(".rts-")), "the smoother's scratch file was left in the session");
+    for f in ["report.md", "tracks_en.png", "altitude.png", "rtk_state.png", "eif.tum", "eif.csv", "eif.kml", "rtk_gps.kml", "eif.geojson", "rtk_gps.geojson", "smoothed.tum", "smoothed.csv", "smoothed.kml", "smoothed.geojson"] {
         assert!(out_dir.join(f).exists(), "{f}");
     }
     let gj: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("eif.geojson")).unwrap()).unwrap();
     let first = &gj["features"][0]["geometry"]["coordinates"][0];
     assert!((first[0].as_f64().unwrap() - 17.9085).abs() < 0.01 && (first[1].as_f64().unwrap() - 40.4545).abs() < 0.01, "lon, lat order");
     let md = std::fs::read_to_string(out_dir.join("report.md")).unwrap();
-    assert!(md.contains("| EIF") && md.contains("T265 displacement: no"));
+    assert!(md.contains("| EIF") && md.contains("| Smoothed") && md.contains("Smoothed position NEES") && md.contains("T265 displacement: no"));
 
     // The fused trajectory, as the reader stage reads it, and as other ROS 2 tools do.
     let s = SessionReader::open(&dir).unwrap();
     let traj = sensorbox::reader::trajectory::Trajectory::load_odometry(&s, sensorbox::reader::session::FUSED_TRAJECTORY_TOPIC).unwrap();
     assert_eq!((traj.frame.as_str(), traj.child_frame.as_str()), ("w", "sb"));
     assert!(traj.samples.len() > 2500 && traj.samples.iter().all(|x| x.pose_cov[0] > 0.0 && x.pose_cov[14] > 0.0));
+    // The smoothed track beside it: same times and frames; its covariance is never above the
+    // filter's (Pˢ = P⁺ + C (Pˢ - P⁻) Cᵀ with Pˢ ≤ P⁻), and at the end they agree.
+    let sm = sensorbox::reader::trajectory::Trajectory::load_odometry(&s, sensorbox::reader::session::SMOOTHED_TRAJECTORY_TOPIC).unwrap();
+    assert_eq!((sm.frame.as_str(), sm.child_frame.as_str()), ("w", "sb"));
+    assert_eq!(sm.samples.len(), traj.samples.len());
+    for (a, b) in sm.samples.iter().zip(&traj.samples) {
+        assert_eq!(a.t_ns, b.t_ns);
+        for i in [0, 7, 14, 21, 28, 35] {
+            assert!(a.pose_cov[i] > 0.0 && a.pose_cov[i] <= b.pose_cov[i] * (1.0 + 1e-9) + 1e-15, "t {}: smoothed variance {} above the filter's {}", a.t_ns, a.pose_cov[i], b.pose_cov[i]);
+        }
+    }
+    let (ea, eb) = (sm.samples.last().unwrap(), traj.samples.last().unwrap());
+    assert!((ea.pose.translation - eb.pose.translation).norm() < 1e-9, "the last smoothed pose is the filter's");
+    // The reader stage's poses: smoothed by default; an eif.mcap from before the smoother (only
+    // /eif/odom) gives the causal poses instead, and sync lists no smoothed track.
+    use sensorbox::reader::poses::{self, PoseSource};
+    assert_eq!(poses::load(&s, PoseSource::Smoothed).unwrap().source, PoseSource::Smoothed);
+    assert_eq!(poses::load(&s, PoseSource::Eif).unwrap().trajectory.samples.len(), traj.samples.len());
+    let names = |s: &SessionReader| sensorbox::reader::sync::load_trajectories(s).unwrap().into_iter().map(|t| t.name).collect::<Vec<_>>();
+    assert!(names(&s).contains(&"smoothed".to_string()) && names(&s).contains(&"eif".to_string()));
+    let old = tmp.path().join("fused-before-the-smoother");
+    std::fs::create_dir_all(&old).unwrap();
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let e = e.unwrap();
+        if e.file_type().unwrap().is_file() && e.file_name() != "eif.mcap" {
+            std::fs::copy(e.path(), old.join(e.file_name())).unwrap();
+        }
+    }
+    let origin = poses::load(&s, PoseSource::Eif).unwrap().origin;
+    let causal_only = [fusion::output::Track { topic: fusion::output::FUSED_TOPIC, traj: &traj, twist: &vec![(Vec3::ZERO, [0.0; 9]); traj.samples.len()] }];
+    fusion::output::write_mcap(&old, &causal_only, Some(&origin), &[]).unwrap();
+    let so = SessionReader::open(&old).unwrap();
+    let fallback = poses::load(&so, PoseSource::Smoothed).unwrap();
+    assert_eq!(fallback.source, PoseSource::Eif);
+    assert_eq!(fallback.trajectory.samples.len(), traj.samples.len());
+    assert!(names(&so).contains(&"eif".to_string()) && !names(&so).contains(&"smoothed".to_string()));
     if python_readers_available() {
         let code = r#"
 import sys, math
@@ -307,8 +349,12 @@ from pathlib import Path
 f = sys.argv[1]
 r = make_reader(open(f, 'rb'), decoder_factories=[DecoderFactory()])
 assert r.get_header().profile == 'ros2'
-n = 0; origin = None; tf = 0
+n = 0; origin = None; tf = 0; ns = 0
 for schema, ch, m, msg in r.iter_decoded_messages():
+    if ch.topic == '/smoothed/odom':
+        assert schema.name == 'nav_msgs/msg/Odometry' and msg.header.frame_id == 'w' and msg.child_frame_id == 'sb'
+        assert msg.pose.covariance[0] > 0 and msg.pose.covariance[35] > 0
+        ns += 1
     if ch.topic == '/eif/odom':
         assert schema.name == 'nav_msgs/msg/Odometry' and msg.header.frame_id == 'w' and msg.child_frame_id == 'sb'
         q = msg.pose.pose.orientation
@@ -322,6 +368,7 @@ for schema, ch, m, msg in r.iter_decoded_messages():
 with AnyReader([Path(f)]) as ar:
     k = sum(1 for c, t, raw in ar.messages() if c.topic == '/eif/odom' and ar.deserialize(raw, c.msgtype).child_frame_id == 'sb')
 assert k == n, (k, n)
+assert ns == n, (ns, n)
 assert origin and abs(origin[0] - 40.4545) < 0.01, origin
 assert tf >= 2, tf
 print('ok', n)
@@ -334,7 +381,7 @@ print('ok', n)
             let only = tmp.path().join("only-eif");
             std::fs::create_dir_all(&only).unwrap();
             std::fs::copy(dir.join("eif.mcap"), only.join("eif.mcap")).unwrap();
-            let out = Command::new("python3").arg(tool).arg(&only).args(["--expect", "/eif/odom=50"]).output().unwrap();
+            let out = Command::new("python3").arg(tool).arg(&only).args(["--expect", "/eif/odom=50", "--expect", "/smoothed/odom=50"]).output().unwrap();
             assert!(out.status.success(), "check-session: {}", String::from_utf8_lossy(&out.stdout));
         }
     }
