@@ -242,7 +242,7 @@ fn bad_input_gives_clear_errors() {
     let s = session();
     let out = tempfile::tempdir().unwrap();
     let stderr = |o: &std::process::Output| String::from_utf8_lossy(&o.stderr).into_owned();
-    // No fused trajectory yet (default poses: eif).
+    // No fused trajectory yet (default poses: smoothed, from eif.mcap).
     if !s.dir.join("eif.mcap").exists() {
         let o = map(s, out.path(), &[]);
         assert!(!o.status.success());
