@@ -184,16 +184,24 @@ fn a_map_with_fused_poses_meets_the_quality_goals() {
     let o = sensorbox(&["fuse", session]);
     assert!(o.status.success(), "fuse: {}", String::from_utf8_lossy(&o.stderr));
     let mut figures = Vec::new();
-    for poses in ["eif", "ground-truth", "rtk-imu"] {
+    // "smoothed" is the default: no --poses.
+    for poses in ["smoothed", "eif", "ground-truth", "rtk-imu"] {
         let out = tmp.path().join(format!("map-{poses}"));
-        let o = sensorbox(&["map", session, "--out", out.to_str().unwrap(), "--poses", poses]);
+        let mut args = vec!["map", session, "--out", out.to_str().unwrap()];
+        if poses != "smoothed" {
+            args.extend(["--poses", poses]);
+        }
+        let o = sensorbox(&args);
         assert!(o.status.success(), "{poses}: {}", String::from_utf8_lossy(&o.stderr));
+        assert_eq!(map_json(&out)["poses"], poses, "the map report names the poses used");
         let (mean, p95, n) = quality_every(&out, 23, if poses == "rtk-imu" { 97 } else { 7 });
         eprintln!("{poses} poses: mean {mean:.4} m, p95 {p95:.4} m over {n} points");
         figures.push((mean, p95));
         std::fs::remove_dir_all(&out).unwrap();
     }
-    let [(mean, p95), (t_mean, t_p95), (r_mean, r_p95)] = figures[..] else { unreachable!() };
+    let [(s_mean, s_p95), (mean, p95), (t_mean, t_p95), (r_mean, r_p95)] = figures[..] else { unreachable!() };
+    assert!(s_mean <= 0.02 && s_p95 <= 0.05, "smoothed poses: mean {s_mean} p95 {s_p95} (true poses {t_mean}/{t_p95})");
+    assert!(t_mean <= s_mean && t_p95 <= s_p95, "true poses should be the floor: {t_mean}/{t_p95} vs smoothed {s_mean}/{s_p95}");
     assert!(mean <= 0.02 && p95 <= 0.05, "fused poses: mean {mean} p95 {p95} (true poses {t_mean}/{t_p95})");
     assert!(t_mean <= mean && t_p95 <= p95, "true poses should be the floor: {t_mean}/{t_p95} vs {mean}/{p95}");
     assert!(r_p95 > 2.0 * p95 && r_mean > mean, "GNSS-only through the outage {r_mean}/{r_p95} should be far worse than fused {mean}/{p95}");
