@@ -57,7 +57,7 @@ fn accuracy_goals_on_whole_loops_with_rtk_outages_and_each_sensor_missing() {
     for (k, seed) in [21u64, 22, 23].into_iter().enumerate() {
         let dir = simulate(tmp.path(), &text, seed, None);
         let inp = Inputs::load(&dir).unwrap();
-        let c = fusion::compute(&inp, &params);
+        let c = fusion::compute(&inp, &params).unwrap();
         let (eif, rtk, t265) = (&c.sources["eif"], &c.sources["rtk_gps"], &c.sources["t265"]);
         let eif_truth = eif.truth.as_ref().unwrap();
         let nees = eif.nees_position.as_ref().unwrap();
@@ -77,6 +77,23 @@ fn accuracy_goals_on_whole_loops_with_rtk_outages_and_each_sensor_missing() {
         assert!(nees.fraction_within_95 > 0.8, "seed {seed}: NEES inside its 95 % bounds only {:.1} % of the time", 100.0 * nees.fraction_within_95);
         assert_eq!(c.eif.stats.gnss_reinitialisations, 0);
         assert!(c.eif.stats.t265_displacement.applied > 1000 && c.eif.stats.imu_orientation.applied > 200);
+
+        // The RTS smoother over the same filter: every pose sees the whole session, so the
+        // outages are bridged from both ends.
+        let sm = &c.sources["smoothed"];
+        let sm_truth = sm.truth.as_ref().unwrap();
+        let sm_nees = sm.nees_position.as_ref().unwrap();
+        let (eif_out, sm_out) = (eif_truth.ape_rmse_by_rtk_state["none"], sm_truth.ape_rmse_by_rtk_state["none"]);
+        eprintln!(
+            "seed {seed} smoothed: APE RMSE {:.3} m ({:.2} of the EIF's), in outages {sm_out:.3} m ({:.2} of the EIF's {eif_out:.3} m), max {:.3} m; NEES mean {:.2}, {:.1} % inside 95 %; {} nodes, at most {} in memory",
+            ape(&c, "smoothed"), ape(&c, "smoothed") / ape(&c, "eif"), sm_out / eif_out, sm.ape_max.unwrap(), sm_nees.mean, 100.0 * sm_nees.fraction_within_95,
+            c.smoothed.stats.nodes, c.smoothed.stats.max_nodes_in_memory
+        );
+        assert_eq!(c.smoothed.traj.samples.len(), c.eif.traj.samples.len(), "same rate as the causal track");
+        assert!(c.smoothed.traj.samples.iter().zip(&c.eif.traj.samples).all(|(a, b)| a.t_ns == b.t_ns));
+        assert!(ape(&c, "smoothed") <= 0.8 * ape(&c, "eif"), "seed {seed}: smoothed APE {} not at most 0.8x the EIF's {}", ape(&c, "smoothed"), ape(&c, "eif"));
+        assert!(sm_out <= 0.7 * eif_out, "seed {seed}: smoothed APE in the outages {sm_out} not at most 0.7x the EIF's {eif_out}");
+        assert_eq!(c.smoothed.stats.singular, 0);
 
         // The baselines. RTK fixed: the RTK-only track where the carrier was fixed, so without
         // the outages' 1 m class fixes: well below the whole track's error, and every epoch of
@@ -115,7 +132,7 @@ fn accuracy_goals_on_whole_loops_with_rtk_outages_and_each_sensor_missing() {
         let rtk_ape = ape(&c, "rtk_gps");
         let mut no_t265 = Inputs::load(&dir).unwrap();
         no_t265.t265.clear();
-        let c1 = fusion::compute(&no_t265, &params);
+        let c1 = fusion::compute(&no_t265, &params).unwrap();
         assert!(!c1.sources["t265"].available && c1.eif.stats.t265_displacement.applied == 0);
         eprintln!("seed {seed} without T265: EIF APE {:.3} m", ape(&c1, "eif"));
         assert!(ape(&c1, "eif") < rtk_ape, "without the T265 the EIF still beats RTK alone");
@@ -126,7 +143,7 @@ fn accuracy_goals_on_whole_loops_with_rtk_outages_and_each_sensor_missing() {
 
         let mut no_orientation = Inputs::load(&dir).unwrap();
         no_orientation.imu.iter_mut().for_each(|s| s.orientation = None);
-        let c2 = fusion::compute(&no_orientation, &params);
+        let c2 = fusion::compute(&no_orientation, &params).unwrap();
         assert_eq!(c2.eif.stats.imu_orientation.applied, 0);
         assert!(c2.eif.stats.yaw_from_motion_at_s.is_some(), "heading from the direction of travel");
         eprintln!("seed {seed} without IMU orientation: EIF APE {:.3} m (heading from motion at {:.1} s)", ape(&c2, "eif"), c2.eif.stats.yaw_from_motion_at_s.unwrap());
@@ -138,7 +155,7 @@ fn accuracy_goals_on_whole_loops_with_rtk_outages_and_each_sensor_missing() {
         let (a, b) = (t0 + 150_000_000_000, t0 + 190_000_000_000);
         gap.fixes.retain(|f| f.t_ns < a || f.t_ns > b);
         gap.vels.retain(|v| v.t_ns < a || v.t_ns > b);
-        let c3 = fusion::compute(&gap, &params);
+        let c3 = fusion::compute(&gap, &params).unwrap();
         let truth = c3.truth.as_ref().unwrap();
         let worst = c3.eif.traj.samples.iter().filter(|s| s.t_ns > a && s.t_ns < b).filter_map(|s| truth.interpolate(s.t_ns, 50_000_000).map(|g| (s.pose.translation - g.translation).norm())).fold(0.0, f64::max);
         eprintln!("seed {seed} with 40 s without GNSS: EIF APE {:.3} m, worst in the gap {worst:.3} m", ape(&c3, "eif"));
@@ -148,7 +165,7 @@ fn accuracy_goals_on_whole_loops_with_rtk_outages_and_each_sensor_missing() {
         let mut no_gnss = Inputs::load(&dir).unwrap();
         no_gnss.fixes.clear();
         no_gnss.vels.clear();
-        let c4 = fusion::compute(&no_gnss, &params);
+        let c4 = fusion::compute(&no_gnss, &params).unwrap();
         assert!(c4.origin.is_none() && c4.truth.is_none() && !c4.sources["rtk_gps"].available);
         let last = c4.eif.traj.samples.last().unwrap().pose.translation;
         assert!(c4.eif.traj.samples.len() > 10_000 && last.norm().is_finite());
@@ -226,7 +243,7 @@ fn bad_samples_are_rejected_and_counted_and_a_truncated_file_is_read_up_to_its_d
     let t265_span = span(&inp.t265.iter().map(|s| s.t_ns).collect::<Vec<_>>());
     assert!(t265_span > 15.0 && t265_span < 35.0, "the complete chunks before the cut are read ({t265_span} s)");
 
-    let c = fusion::compute(&inp, &EifParams::default());
+    let c = fusion::compute(&inp, &EifParams::default()).unwrap();
     let eif = c.sources["eif"].ape_rmse.unwrap();
     assert!(eif < 0.2, "the rejected samples do not spoil the estimate (APE {eif})");
     assert!(c.eif.traj.samples.iter().all(|s| s.pose.translation.norm().is_finite()));
@@ -251,7 +268,7 @@ fn fuse_end_to_end_without_a_t265_and_refuses_a_session_without_an_imu() {
     let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let on_disk: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("report.json")).unwrap()).unwrap();
     assert_eq!(r["sources"], on_disk["sources"]);
-    for src in ["rtk_gps", "rtk_fixed", "gnss_imu", "eif"] {
+    for src in ["rtk_gps", "rtk_fixed", "gnss_imu", "eif", "smoothed"] {
         for key in ["D", "D_EN", "D_U", "sigma_U", "ape_rmse", "rpe_rmse"] {
             assert!(r["sources"][src][key].as_f64().is_some_and(f64::is_finite), "sources.{src}.{key}");
         }
@@ -266,20 +283,62 @@ fn fuse_end_to_end_without_a_t265_and_refuses_a_session_without_an_imu() {
     assert_eq!(r["used"]["imu_orientation"], true);
     assert!(r["notes"].as_array().unwrap().iter().any(|n| n.as_str().unwrap().contains("no T265")));
     assert!((r["enu_origin"]["lat_deg"].as_f64().unwrap() - 40.4545).abs() < 0.01);
-    for f in ["report.md", "tracks_en.png", "altitude.png", "rtk_state.png", "eif.tum", "eif.csv", "eif.kml", "rtk_gps.kml", "eif.geojson", "rtk_gps.geojson"] {
+    // The smoothed source has the same keys as the causal one (NEES too).
+    let keys = |v: &serde_json::Value| v.as_object().unwrap().keys().cloned().collect::<Vec<_>>();
+    assert_eq!(keys(&r["sources"]["smoothed"]), keys(&r["sources"]["eif"]));
+    assert!(r["sources"]["smoothed"]["ape_rmse"].as_f64().unwrap() < r["sources"]["eif"]["ape_rmse"].as_f64().unwrap());
+    assert!(r["smoother"]["nodes"].as_u64().unwrap() > 3000 && r["smoother"]["singular"] == 0);
+    assert!(!std::fs::read_dir(&dir).unwrap().any(|e| e.unwrap().file_name().to_string_lossy().starts_with(".rts-")), "the smoother's scratch file was left in the session");
+    for f in ["report.md", "tracks_en.png", "altitude.png", "rtk_state.png", "eif.tum", "eif.csv", "eif.kml", "rtk_gps.kml", "eif.geojson", "rtk_gps.geojson", "smoothed.tum", "smoothed.csv", "smoothed.kml", "smoothed.geojson"] {
         assert!(out_dir.join(f).exists(), "{f}");
     }
     let gj: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("eif.geojson")).unwrap()).unwrap();
     let first = &gj["features"][0]["geometry"]["coordinates"][0];
     assert!((first[0].as_f64().unwrap() - 17.9085).abs() < 0.01 && (first[1].as_f64().unwrap() - 40.4545).abs() < 0.01, "lon, lat order");
     let md = std::fs::read_to_string(out_dir.join("report.md")).unwrap();
-    assert!(md.contains("| EIF") && md.contains("T265 displacement: no"));
+    assert!(md.contains("| EIF") && md.contains("| Smoothed") && md.contains("Smoothed position NEES") && md.contains("T265 displacement: no"));
 
     // The fused trajectory, as the reader stage reads it, and as other ROS 2 tools do.
     let s = SessionReader::open(&dir).unwrap();
     let traj = sensorbox::reader::trajectory::Trajectory::load_odometry(&s, sensorbox::reader::session::FUSED_TRAJECTORY_TOPIC).unwrap();
     assert_eq!((traj.frame.as_str(), traj.child_frame.as_str()), ("w", "sb"));
     assert!(traj.samples.len() > 2500 && traj.samples.iter().all(|x| x.pose_cov[0] > 0.0 && x.pose_cov[14] > 0.0));
+    // The smoothed track beside it: same times and frames; its covariance is never above the
+    // filter's (Pˢ = P⁺ + C (Pˢ - P⁻) Cᵀ with Pˢ ≤ P⁻), and at the end they agree.
+    let sm = sensorbox::reader::trajectory::Trajectory::load_odometry(&s, sensorbox::reader::session::SMOOTHED_TRAJECTORY_TOPIC).unwrap();
+    assert_eq!((sm.frame.as_str(), sm.child_frame.as_str()), ("w", "sb"));
+    assert_eq!(sm.samples.len(), traj.samples.len());
+    for (a, b) in sm.samples.iter().zip(&traj.samples) {
+        assert_eq!(a.t_ns, b.t_ns);
+        for i in [0, 7, 14, 21, 28, 35] {
+            assert!(a.pose_cov[i] > 0.0 && a.pose_cov[i] <= b.pose_cov[i] * (1.0 + 1e-9) + 1e-15, "t {}: smoothed variance {} above the filter's {}", a.t_ns, a.pose_cov[i], b.pose_cov[i]);
+        }
+    }
+    let (ea, eb) = (sm.samples.last().unwrap(), traj.samples.last().unwrap());
+    assert!((ea.pose.translation - eb.pose.translation).norm() < 1e-9, "the last smoothed pose is the filter's");
+    // The reader stage's poses: smoothed by default; an eif.mcap from before the smoother (only
+    // /eif/odom) gives the causal poses instead, and sync lists no smoothed track.
+    use sensorbox::reader::poses::{self, PoseSource};
+    assert_eq!(poses::load(&s, PoseSource::Smoothed).unwrap().source, PoseSource::Smoothed);
+    assert_eq!(poses::load(&s, PoseSource::Eif).unwrap().trajectory.samples.len(), traj.samples.len());
+    let names = |s: &SessionReader| sensorbox::reader::sync::load_trajectories(s).unwrap().into_iter().map(|t| t.name).collect::<Vec<_>>();
+    assert!(names(&s).contains(&"smoothed".to_string()) && names(&s).contains(&"eif".to_string()));
+    let old = tmp.path().join("fused-before-the-smoother");
+    std::fs::create_dir_all(&old).unwrap();
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let e = e.unwrap();
+        if e.file_type().unwrap().is_file() && e.file_name() != "eif.mcap" {
+            std::fs::copy(e.path(), old.join(e.file_name())).unwrap();
+        }
+    }
+    let origin = poses::load(&s, PoseSource::Eif).unwrap().origin;
+    let causal_only = [fusion::output::Track { topic: fusion::output::FUSED_TOPIC, traj: &traj, twist: &vec![(Vec3::ZERO, [0.0; 9]); traj.samples.len()] }];
+    fusion::output::write_mcap(&old, &causal_only, Some(&origin), &[]).unwrap();
+    let so = SessionReader::open(&old).unwrap();
+    let fallback = poses::load(&so, PoseSource::Smoothed).unwrap();
+    assert_eq!(fallback.source, PoseSource::Eif);
+    assert_eq!(fallback.trajectory.samples.len(), traj.samples.len());
+    assert!(names(&so).contains(&"eif".to_string()) && !names(&so).contains(&"smoothed".to_string()));
     if python_readers_available() {
         let code = r#"
 import sys, math
@@ -290,8 +349,12 @@ from pathlib import Path
 f = sys.argv[1]
 r = make_reader(open(f, 'rb'), decoder_factories=[DecoderFactory()])
 assert r.get_header().profile == 'ros2'
-n = 0; origin = None; tf = 0
+n = 0; origin = None; tf = 0; ns = 0
 for schema, ch, m, msg in r.iter_decoded_messages():
+    if ch.topic == '/smoothed/odom':
+        assert schema.name == 'nav_msgs/msg/Odometry' and msg.header.frame_id == 'w' and msg.child_frame_id == 'sb'
+        assert msg.pose.covariance[0] > 0 and msg.pose.covariance[35] > 0
+        ns += 1
     if ch.topic == '/eif/odom':
         assert schema.name == 'nav_msgs/msg/Odometry' and msg.header.frame_id == 'w' and msg.child_frame_id == 'sb'
         q = msg.pose.pose.orientation
@@ -305,6 +368,7 @@ for schema, ch, m, msg in r.iter_decoded_messages():
 with AnyReader([Path(f)]) as ar:
     k = sum(1 for c, t, raw in ar.messages() if c.topic == '/eif/odom' and ar.deserialize(raw, c.msgtype).child_frame_id == 'sb')
 assert k == n, (k, n)
+assert ns == n, (ns, n)
 assert origin and abs(origin[0] - 40.4545) < 0.01, origin
 assert tf >= 2, tf
 print('ok', n)
@@ -317,7 +381,7 @@ print('ok', n)
             let only = tmp.path().join("only-eif");
             std::fs::create_dir_all(&only).unwrap();
             std::fs::copy(dir.join("eif.mcap"), only.join("eif.mcap")).unwrap();
-            let out = Command::new("python3").arg(tool).arg(&only).args(["--expect", "/eif/odom=50"]).output().unwrap();
+            let out = Command::new("python3").arg(tool).arg(&only).args(["--expect", "/eif/odom=50", "--expect", "/smoothed/odom=50"]).output().unwrap();
             assert!(out.status.success(), "check-session: {}", String::from_utf8_lossy(&out.stdout));
         }
     }
