@@ -61,16 +61,18 @@ fn image_pool(rng: &mut Rng, w: u32, h: u32, fmt: PixelFormat) -> Vec<Image> {
     (0..8)
         .map(|k| {
             let n = (w * h * bpp) as usize;
-            let mut v = vec![0u8; n];
             let mut x = rng.next_u64();
-            for (i, b) in v.iter_mut().enumerate() {
-                x ^= x << 13;
-                x ^= x >> 7;
-                x ^= x << 17;
-                let px = (i as u32 / bpp) % w;
-                *b = ((px + k * 13) % 200) as u8 / 2 + (x & 0x1f) as u8;
-            }
-            Image { width: w, height: h, format: fmt, step: w * bpp, data: Arc::from(v) }
+            // Filled in place, with the room for the header in front, as a driver builds a frame.
+            let data = FrameBuf::new(n, |v| {
+                for (i, b) in v.iter_mut().enumerate() {
+                    x ^= x << 13;
+                    x ^= x >> 7;
+                    x ^= x << 17;
+                    let px = (i as u32 / bpp) % w;
+                    *b = ((px + k * 13) % 200) as u8 / 2 + (x & 0x1f) as u8;
+                }
+            });
+            Image { width: w, height: h, format: fmt, step: w * bpp, data }
         })
         .collect()
 }
@@ -113,7 +115,7 @@ fn recorded_frames(session: &Path, max: usize) -> Recorded {
             assert_eq!(v.format, Some(fmt), "{}: encoding {}", m.channel.topic, v.encoding);
             let frames = out.entry(cam.to_string()).or_default().entry(kind).or_default();
             if frames.len() < max {
-                frames.push(Image { width: v.width, height: v.height, format: fmt, step: v.step, data: Arc::from(v.data) });
+                frames.push(Image { width: v.width, height: v.height, format: fmt, step: v.step, data: FrameBuf::from(v.data) });
             }
         }
     }
@@ -337,7 +339,8 @@ fn size_text(size: (u64, u64), msgs: &[Msg], sizes: &[usize]) -> String {
     )
 }
 
-fn recorder_write(dir: &Path, msgs: &[Msg], devices: &Devices, codec: Codec) -> (f64, f64, (u64, u64)) {
+/// Wall and CPU seconds, the files' bytes, and the images that took the writer's copying path.
+fn recorder_write(dir: &Path, msgs: &[Msg], devices: &Devices, codec: Codec) -> (f64, f64, (u64, u64), u64) {
     let sdir = dir.join("session");
     std::fs::create_dir_all(&sdir).unwrap();
     let t0 = Instant::now();
@@ -348,14 +351,16 @@ fn recorder_write(dir: &Path, msgs: &[Msg], devices: &Devices, codec: Codec) -> 
     for m in msgs {
         writers[m.device].write(&sample_of(m, &frame)).unwrap();
     }
+    let mut copied = 0;
     for w in writers {
+        copied += w.images_copied();
         w.finish().unwrap();
     }
     let wall = t0.elapsed().as_secs_f64();
     let cpu = cpu_seconds() - c0;
     let size = dir_bytes(&sdir);
     std::fs::remove_dir_all(&sdir).unwrap();
-    (wall, cpu, size)
+    (wall, cpu, size, copied)
 }
 
 struct Paced {
@@ -572,7 +577,7 @@ fn main() {
     }
     let (mut ratios, mut ratios_pattern) = (Vec::new(), Vec::new());
     for rep in 0..reps {
-        let (raw, (wall, cpu, size)) = if rep % 2 == 0 {
+        let (raw, (wall, cpu, size, copied)) = if rep % 2 == 0 {
             settle();
             let raw = raw_write(&dir, bytes);
             settle();
@@ -589,7 +594,7 @@ fn main() {
         ratios.push(ratio);
         ratios_pattern.push(pattern / wall);
         println!(
-            "rep {rep}: dd-like raw {:.2} s ({:.0} MB/s) | raw per-device {:.2} s ({:.0} MB/s) | recorder {:.2} s ({:.0} MB/s, {:.2} x real time), {:.2} CPU s/GB, {} | recorder/dd {:.2}, recorder/per-device {:.2}",
+            "rep {rep}: dd-like raw {:.2} s ({:.0} MB/s) | raw per-device {:.2} s ({:.0} MB/s) | recorder {:.2} s ({:.0} MB/s, {:.2} x real time), {:.2} CPU s/GB, {}, {copied} images copied | recorder/dd {:.2}, recorder/per-device {:.2}",
             raw, bytes as f64 / 1e6 / raw, pattern, bytes as f64 / 1e6 / pattern, wall, bytes as f64 / 1e6 / wall, seconds / wall,
             cpu / (bytes as f64 / 1e9), size_text(size, &msgs, &sizes), ratio, pattern / wall
         );

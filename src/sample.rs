@@ -183,6 +183,11 @@ impl PixelFormat {
     }
 }
 
+/// A camera frame's pixels: shared, with room in front for the recorder's message header
+/// (`crates/framebuf` says why). Producers build them with `FrameBuf::new` or
+/// `FrameBuf::copy_from_slice`; the realsense driver's frames are already one.
+pub use sensorbox_framebuf::FrameBuf;
+
 /// A camera frame. `data` is shared so a frame can go to the recorder and to a live preview
 /// without a copy.
 #[derive(Debug, Clone)]
@@ -192,7 +197,7 @@ pub struct Image {
     pub format: PixelFormat,
     /// Bytes per row.
     pub step: u32,
-    pub data: Arc<[u8]>,
+    pub data: FrameBuf,
 }
 
 /// Pinhole intrinsics of one image stream, as `sensor_msgs/CameraInfo` carries them.

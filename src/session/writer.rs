@@ -206,6 +206,8 @@ pub struct DeviceWriter {
     file: Option<OpenFile>,
     files: Vec<String>,
     buf: Vec<u8>,
+    /// Images that took the copying path (see [`DeviceWriter::write`]).
+    images_copied: u64,
     last_flush_wall: Instant,
     last_flush_log_ns: u64,
     last_sync_wall: Instant,
@@ -233,6 +235,7 @@ impl DeviceWriter {
             file: None,
             files: Vec::new(),
             buf: Vec::new(),
+            images_copied: 0,
             last_flush_wall: Instant::now(),
             last_flush_log_ns: 0,
             last_sync_wall: Instant::now(),
@@ -362,8 +365,23 @@ impl DeviceWriter {
             };
             self.declare(StreamDef::new(topic, encode::ros_type(&sample.payload), qos))?;
         }
+        let (seq, log_ns) = (sample.seq, sample.host_time.real_ns);
+        if let Payload::Image(img) = &sample.payload {
+            // The header goes into the room in front of the pixels and header and pixels go to
+            // the chunk as one slice: the pixels' one copy. A frame without room for this header
+            // (a long frame_id, a buffer built with none) or whose room another writer is using
+            // right now (one pooled frame recorded by two devices) takes the copying path below,
+            // which gives the same bytes.
+            let head = encode::image_header(std::mem::take(&mut self.buf), sample.stamp_ns, &sample.frame_id, img);
+            let written = img.data.with_prefix(&head, |message| self.write_encoded(topic, seq, log_ns, message));
+            self.buf = head;
+            if let Some(r) = written {
+                return r;
+            }
+            self.images_copied += 1;
+        }
         let buf = encode::encode_payload(std::mem::take(&mut self.buf), sample.stamp_ns, &sample.frame_id, &sample.payload);
-        let r = self.write_encoded(topic, sample.seq, sample.host_time.real_ns, &buf);
+        let r = self.write_encoded(topic, seq, log_ns, &buf);
         self.buf = buf;
         r
     }
@@ -500,6 +518,12 @@ impl DeviceWriter {
         Ok(DeviceSummary { device: self.device.clone(), files: std::mem::take(&mut self.files), streams })
     }
 
+    /// Images written so far through the copying path: their frame had no room for the header
+    /// or another writer was using it (0 when every frame went behind its header).
+    pub fn images_copied(&self) -> u64 {
+        self.images_copied
+    }
+
     pub fn stats(&self, topic: &str) -> Option<&StreamStats> {
         self.index.get(topic).map(|&i| &self.stats[i])
     }
@@ -571,7 +595,7 @@ mod tests {
                 ((i / bpp % w) / 4 + (i / bpp / w) / 8 + k as u32) as u8 ^ u8::from(x & 7 == 0)
             })
             .collect();
-        Payload::Image(crate::sample::Image { width: w, height: h, format, step: w * bpp, data: Arc::from(data) })
+        Payload::Image(crate::sample::Image { width: w, height: h, format, step: w * bpp, data: crate::sample::FrameBuf::from(data) })
     }
 
     #[test]
@@ -623,6 +647,62 @@ mod tests {
                 assert!(got[..] == sent[..kept], "{name}, cut in chunk {n}: {} messages back, {kept} expected", got.len());
             }
         }
+    }
+
+    #[test]
+    fn images_written_behind_their_header_are_the_bytes_of_the_copying_path() {
+        use crate::sample::{FrameBuf, Image, PixelFormat};
+        let dir = tempfile::tempdir().unwrap();
+        let topic = "/cam/image";
+        let defs = vec![StreamDef::new(topic, "sensor_msgs/msg/Image", Qos::SensorData)];
+        let mut w = DeviceWriter::create(dir.path(), "cam", WriterOptions::default(), defs, Vec::new()).unwrap();
+        let mut sent = Vec::new();
+        let mut pixels_of = Vec::new();
+        let mut k = 0u64;
+        let mut write = |w: &mut DeviceWriter, frame_id: &str, img: Image, hold_room: bool| {
+            k += 1;
+            let s = Sample { stream: StreamId::new(topic), frame_id: Arc::from(frame_id), payload: Payload::Image(img.clone()), ..sample(k, k * 33_333_333) };
+            let want = encode::encode_payload(Vec::new(), s.stamp_ns, &s.frame_id, &s.payload);
+            // Both encoders agree before either reaches a file.
+            assert_eq!([encode::image_header(Vec::new(), s.stamp_ns, &s.frame_id, &img), img.data.to_vec()].concat(), want, "frame_id {frame_id:?}");
+            if hold_room {
+                img.data.with_prefix(&[], |_| w.write(&s).unwrap()).unwrap();
+            } else {
+                w.write(&s).unwrap();
+            }
+            sent.push(want);
+            pixels_of.push((img.data.clone(), img.data.to_vec()));
+        };
+        // frame_ids of 0 to 8 bytes put the fields after the frame_id at every offset mod 4, with
+        // each encoding (4 or 5 bytes with its NUL: the step's alignment moves too) and odd
+        // pixel counts; the longest frame_id still fits the room.
+        let fitting = "f".repeat(sensorbox_framebuf::HEAD_ROOM - 64);
+        let frame_ids: Vec<String> = (0..=8).map(|n| "abcdefgh"[..n].to_string()).chain([fitting]).collect();
+        for id in &frame_ids {
+            for (format, width) in [(PixelFormat::Rgb8, 5u32), (PixelFormat::Z16, 3), (PixelFormat::Y8, 7)] {
+                let n = (width * 3 * format.bytes_per_pixel()) as usize;
+                let data = FrameBuf::new(n, |p| p.iter_mut().enumerate().for_each(|(i, b)| *b = (i * 31 + id.len() + width as usize) as u8));
+                write(&mut w, id, Image { width, height: 3, format, step: width * format.bytes_per_pixel(), data }, false);
+            }
+        }
+        assert_eq!(w.images_copied(), 0, "every frame had room");
+        // The copying path: a frame_id too long for the room, a buffer without room, a room in use.
+        let long = "l".repeat(sensorbox_framebuf::HEAD_ROOM);
+        let img = |room| Image { width: 3, height: 1, format: PixelFormat::Rgb8, step: 9, data: FrameBuf::with_room(room, 9, |p| p.fill(0x5a)) };
+        write(&mut w, &long, img(sensorbox_framebuf::HEAD_ROOM), false);
+        write(&mut w, "cam_link", img(0), false);
+        write(&mut w, "cam_link", img(sensorbox_framebuf::HEAD_ROOM), true);
+        assert_eq!(w.images_copied(), 3);
+        w.finish().unwrap();
+        let data = std::fs::read(dir.path().join("cam.mcap")).unwrap();
+        let got: Vec<Vec<u8>> = mcap::MessageStream::new(&data).unwrap().map(|m| m.unwrap()).filter(|m| m.channel.topic == topic).map(|m| m.data.into_owned()).collect();
+        assert_eq!(got.len(), sent.len());
+        for (i, (g, s)) in got.iter().zip(&sent).enumerate() {
+            assert!(g == s, "message {i}: {} bytes written, {} by the copying encoder", g.len(), s.len());
+            assert_eq!(crate::session::ros2::decode::image(g).unwrap().data, &pixels_of[i].1[..]);
+        }
+        // Writing left every frame's pixels as they were.
+        assert!(pixels_of.iter().all(|(buf, before)| buf[..] == before[..]));
     }
 
     #[test]

@@ -168,7 +168,6 @@ mod tests {
         use crate::config::{BoxConfig, DeviceKind};
         use crate::sim::camera::D435Profile;
         use crate::sim::devices::{camera_stream_topics, describe, frameset_samples};
-        use std::sync::Arc;
         let profile = D435Profile::small();
         let mut cfg = BoxConfig::simulated();
         for global in [true, false] {
@@ -179,7 +178,7 @@ mod tests {
                 assert!(plan.streams.iter().all(|(_, i)| i.time_domain == want), "{}: {:?}", d.name, plan.streams);
                 assert_eq!(plan.info.details["global_time"], global.to_string());
                 let ts = CameraTimestamps::new(&Rng::new(1), clock(), d.sim_global_time(), 0);
-                let image: Arc<[u8]> = Arc::from(vec![0u8; 4]);
+                let image = crate::sample::FrameBuf::from(vec![0u8; 4]);
                 let samples = frameset_samples(&camera_stream_topics(&d.name, &profile), std::array::from_fn(|_| (true, 0.001, image.clone())), &ts, 1.0, 0, crate::sample::HostTime { mono_ns: 0, real_ns: 0 });
                 assert_eq!(samples.len(), 8);
                 assert!(samples.iter().all(|s| s.device_time.domain == want && s.device_time == ts.device_time(1.001)));

@@ -288,7 +288,7 @@ pub(crate) fn camera_stream_topics(cam: &str, profile: &D435Profile) -> CameraTo
 /// IR1, IR2, in `CAMERA_STREAMS` order) with its camera_info, timestamped as librealsense would
 /// for a frame rendered at true time `t` plus the stream's phase (device or global time,
 /// [`CameraTimestamps`]). `stamp_ns` is left 0 for the caller's estimator.
-pub(crate) fn frameset_samples(topics: &CameraTopics, images: [(bool, f64, Arc<[u8]>); 4], timestamps: &CameraTimestamps, t: f64, seq: u64, host: HostTime) -> Vec<Sample> {
+pub(crate) fn frameset_samples(topics: &CameraTopics, images: [(bool, f64, FrameBuf); 4], timestamps: &CameraTimestamps, t: f64, seq: u64, host: HostTime) -> Vec<Sample> {
     const FORMATS: [PixelFormat; 4] = [PixelFormat::Rgb8, PixelFormat::Z16, PixelFormat::Y8, PixelFormat::Y8];
     let mut samples = Vec::with_capacity(8);
     for (i, (keep, phase, data)) in images.into_iter().enumerate() {
@@ -308,19 +308,20 @@ pub(crate) fn frameset_samples(topics: &CameraTopics, images: [(bool, f64, Arc<[
 
 /// A camera's rendered images, as its streams carry them.
 struct Rendered {
-    color: Arc<[u8]>,
-    depth: Arc<[u8]>,
-    ir1: Arc<[u8]>,
-    ir2: Arc<[u8]>,
+    color: FrameBuf,
+    depth: FrameBuf,
+    ir1: FrameBuf,
+    ir2: FrameBuf,
 }
 
 impl Rendered {
     fn of(f: camera::D435Frames) -> Rendered {
         Rendered {
-            color: Arc::from(f.color),
-            depth: f.depth.iter().flat_map(|d| d.to_le_bytes()).collect::<Vec<u8>>().into(),
-            ir1: Arc::from(f.ir1),
-            ir2: Arc::from(f.ir2),
+            color: FrameBuf::from(f.color),
+            // Little-endian depth written straight into the frame (no Vec in between).
+            depth: FrameBuf::new(f.depth.len() * 2, |p| p.chunks_exact_mut(2).zip(&f.depth).for_each(|(b, d)| b.copy_from_slice(&d.to_le_bytes()))),
+            ir1: FrameBuf::from(f.ir1),
+            ir2: FrameBuf::from(f.ir2),
         }
     }
 }

@@ -26,7 +26,6 @@
 //! counted, never silently dropped.
 
 use std::collections::BTreeMap;
-use std::sync::Arc;
 
 use sensorbox_rosbag1::ros1::msgs::{self, Ros1Type};
 use sensorbox_rosbag1::ros1::DecodeError;
@@ -34,7 +33,7 @@ use sensorbox_rosbag1::Time;
 
 use crate::description::{CameraDescription, StreamDescription};
 use crate::drops::FrameGapCounter;
-use crate::frame::{Confidence, Extrinsics, Frame, FrameMetadata, Intrinsics, PixelFormat, PoseSample, StreamKind, VideoFrame};
+use crate::frame::{Confidence, Extrinsics, Frame, FrameBuf, FrameMetadata, Intrinsics, PixelFormat, PoseSample, StreamKind, VideoFrame};
 use crate::time::{ClockDomain, RuntimeVersion};
 
 /// One message of the bag, as the container reader gives it.
@@ -189,7 +188,7 @@ struct Pixels {
     height: u32,
     step: u32,
     format: PixelFormat,
-    data: Arc<[u8]>,
+    data: FrameBuf,
 }
 
 /// The messages of one frame, gathered until the receive time moves on.
@@ -405,7 +404,7 @@ impl BagDecoder {
                             return Err(invalid(format!("{}x{} {} image with step {} has {} bytes of pixels", img.width, img.height, img.encoding, img.step, img.data.len())));
                         }
                         let h = &img.header;
-                        f.image = Some(Pixels { seq: h.seq, stamp: h.stamp, width: img.width, height: img.height, step: img.step, format, data: Arc::from(&img.data[..len as usize]) });
+                        f.image = Some(Pixels { seq: h.seq, stamp: h.stamp, width: img.width, height: img.height, step: img.step, format, data: FrameBuf::copy_from_slice(&img.data[..len as usize]) });
                     }
                     (None, _) => f.unrecorded = Some(String::new()),
                     (Some(_), None) => f.unrecorded = Some(format!(" ({encoding})")),

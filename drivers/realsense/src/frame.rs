@@ -1,7 +1,8 @@
 //! Plain frame structs: what a RealSense frame becomes once it is out of the SDK. Nothing here
 //! refers to librealsense; the `sdk` module fills these in.
 
-use std::sync::Arc;
+
+pub use sensorbox_framebuf::FrameBuf;
 
 use crate::time::ClockDomain;
 
@@ -166,7 +167,8 @@ pub struct VideoFrame {
     /// Bytes per row.
     pub stride: u32,
     pub format: PixelFormat,
-    pub data: Arc<[u8]>,
+    /// With room in front for the recorder's message header (`sensorbox_framebuf`).
+    pub data: FrameBuf,
 }
 
 /// T265 tracking confidence (`tracker_confidence`, `mapper_confidence`: 0..=3).

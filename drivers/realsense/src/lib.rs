@@ -29,7 +29,7 @@ pub mod sdk;
 pub use description::{CameraDescription, StreamDescription};
 pub use drops::{FrameGapCounter, FrameOrder};
 pub use frame::{
-    pose_covariance, Confidence, Extrinsics, Frame, FrameMetadata, Intrinsics, PixelFormat, PoseSample, StreamKind, VideoFrame,
+    pose_covariance, Confidence, Extrinsics, Frame, FrameBuf, FrameMetadata, Intrinsics, PixelFormat, PoseSample, StreamKind, VideoFrame,
 };
 pub use settings::{D435Settings, T265Settings};
 pub use time::{ClockDomain, RuntimeVersion};

@@ -16,7 +16,7 @@ use serde_json::{json, Value};
 
 use crate::daemon::core::{free_bytes, Daemon};
 use crate::geodesy::EnuFrame;
-use crate::sample::{HostTime, Image, PixelFormat};
+use crate::sample::{FrameBuf, HostTime, Image, PixelFormat};
 use crate::formats::png::{encode_png, PngKind};
 use crate::formats::ImageRows;
 
@@ -278,7 +278,7 @@ pub fn downsample(img: &Image, max_width: u32) -> Option<Image> {
             }
         }
     }
-    Some(Image { width: w, height: h, format: img.format, step: w * bpp, data: Arc::from(out) })
+    Some(Image { width: w, height: h, format: img.format, step: w * bpp, data: FrameBuf::from(out) })
 }
 
 /// A downsampled image as RGB for a thumbnail: depth colourised (0 = no depth is black), IR
@@ -315,7 +315,7 @@ mod tests {
 
     fn image(format: PixelFormat, w: u32, h: u32, data: Vec<u8>) -> Image {
         let step = w * format.bytes_per_pixel();
-        Image { width: w, height: h, format, step, data: Arc::from(data) }
+        Image { width: w, height: h, format, step, data: FrameBuf::from(data) }
     }
 
     #[test]

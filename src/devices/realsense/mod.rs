@@ -480,7 +480,7 @@ mod tests {
 
         // A frame: image, camera_info and metadata, the frame number as sequence, the time of
         // arrival as host time, the pixels shared (not copied) with the sample.
-        let data: Arc<[u8]> = Arc::from(vec![7u8; 16]);
+        let data = FrameBuf::from(vec![7u8; 16]);
         let v = VideoFrame {
             stream: StreamKind::Depth,
             frame_number: 42,
@@ -499,7 +499,7 @@ mod tests {
         assert_eq!(out[0].device_time, DeviceTime { domain: TimeDomain::Host, ns: 1_700_000_000_033_500_000 });
         assert_eq!(out[0].host_time.real_ns, 1_700_000_000_040_000_000);
         match &out[0].payload {
-            Payload::Image(img) => assert!(Arc::ptr_eq(&img.data, &data) && img.step == 8 && img.format == PixelFormat::Z16),
+            Payload::Image(img) => assert!(FrameBuf::ptr_eq(&img.data, &data) && img.step == 8 && img.format == PixelFormat::Z16),
             p => panic!("{p:?}"),
         }
         match &out[2].payload {
@@ -510,7 +510,7 @@ mod tests {
             p => panic!("{p:?}"),
         }
         // A frame of a stream not declared is left out and counted.
-        let mut ir = match &out[0].payload { Payload::Image(_) => VideoFrame { stream: StreamKind::Infrared(1), frame_number: 1, timestamp_ms: 0.0, domain: ClockDomain::HardwareClock, metadata: FrameMetadata::default(), width: 4, height: 2, stride: 4, format: sensorbox_realsense::PixelFormat::Y8, data: Arc::from(vec![0u8; 8]) }, _ => unreachable!() };
+        let mut ir = match &out[0].payload { Payload::Image(_) => VideoFrame { stream: StreamKind::Infrared(1), frame_number: 1, timestamp_ms: 0.0, domain: ClockDomain::HardwareClock, metadata: FrameMetadata::default(), width: 4, height: 2, stride: 4, format: sensorbox_realsense::PixelFormat::Y8, data: FrameBuf::from(vec![0u8; 8]) }, _ => unreachable!() };
         ir.frame_number = 2;
         assert!(m.samples(vec![Frame::Video(ir)]).is_empty());
         assert_eq!(m.rejected, 1);

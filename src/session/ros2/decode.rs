@@ -218,7 +218,7 @@ mod tests {
 
     #[test]
     fn image_round_trip() {
-        let img = Image { width: 2, height: 2, format: PixelFormat::Z16, step: 4, data: Arc::from(&[1u8, 2, 3, 4, 5, 6, 7, 8][..]) };
+        let img = Image { width: 2, height: 2, format: PixelFormat::Z16, step: 4, data: FrameBuf::from(&[1u8, 2, 3, 4, 5, 6, 7, 8][..]) };
         let b = encode::encode_payload(Vec::new(), 1_700_000_000_123_456_789, "cam_depth", &Payload::Image(img));
         let v = image(&b).unwrap();
         assert_eq!(v.header.stamp_ns, 1_700_000_000_123_456_789);

@@ -66,13 +66,30 @@ pub fn encode_payload(buf: Vec<u8>, stamp_ns: i64, frame_id: &str, payload: &Pay
 
 fn image(w: &mut CdrWriter, stamp_ns: i64, frame_id: &str, img: &Image) {
     w.reserve(img.data.len() + 64);
+    image_fields(w, stamp_ns, frame_id, img);
+    w.bytes(&img.data);
+}
+
+/// Every field of `sensor_msgs/Image` before `data`.
+fn image_fields(w: &mut CdrWriter, stamp_ns: i64, frame_id: &str, img: &Image) {
     header(w, stamp_ns, frame_id);
     w.u32(img.height);
     w.u32(img.width);
     w.string(img.format.ros_encoding());
     w.u8(0); // is_bigendian: all formats are little-endian on x86
     w.u32(img.step);
-    w.bytes(&img.data);
+}
+
+/// The bytes of an image's `sensor_msgs/Image` message in front of its pixels (encapsulation,
+/// every field, `data`'s count), into `buf`: this followed by `img.data` is exactly what
+/// [`encode_payload`] gives, because `data` is a `uint8[]` and needs no alignment. The recorder
+/// writes it into the frame's room ([`crate::sample::FrameBuf::with_prefix`]) instead of copying
+/// the pixels behind it.
+pub fn image_header(buf: Vec<u8>, stamp_ns: i64, frame_id: &str, img: &Image) -> Vec<u8> {
+    let mut w = CdrWriter::new(buf);
+    image_fields(&mut w, stamp_ns, frame_id, img);
+    w.u32(img.data.len() as u32);
+    w.into_inner()
 }
 
 fn imu_msg(w: &mut CdrWriter, stamp_ns: i64, frame_id: &str, imu: &Imu) {

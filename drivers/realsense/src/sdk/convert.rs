@@ -3,7 +3,6 @@
 //! (`frame`); both end in the same `video` and `pose` conversions.
 
 use std::ptr::NonNull;
-use std::sync::Arc;
 
 use realsense_rust::base::{Rs2Extrinsics, Rs2Intrinsics};
 use realsense_rust::frame::{
@@ -13,7 +12,7 @@ use realsense_rust::kind::{Rs2DistortionModel, Rs2Format, Rs2FrameMetadata, Rs2S
 use realsense_rust::stream_profile::StreamProfile;
 use realsense_sys as sys;
 
-use crate::frame::{Confidence, Extrinsics, Frame, FrameMetadata, Intrinsics, PixelFormat, PoseSample, StreamKind, VideoFrame};
+use crate::frame::{Confidence, Extrinsics, Frame, FrameBuf, FrameMetadata, Intrinsics, PixelFormat, PoseSample, StreamKind, VideoFrame};
 use crate::time::ClockDomain;
 
 pub(crate) fn domain(d: Rs2TimestampDomain) -> ClockDomain {
@@ -78,7 +77,8 @@ fn metadata(f: &impl FrameEx) -> FrameMetadata {
     }
 }
 
-/// The one copy out of the SDK: the frame's pixels into an `Arc<[u8]>` the recorder shares.
+/// The one copy out of the SDK: the frame's pixels into a shared buffer with room in front for
+/// the recorder's message header (so the recorder does not copy them again).
 fn video<K>(f: &ImageFrame<K>) -> Option<VideoFrame>
 where
     ImageFrame<K>: FrameEx,
@@ -90,7 +90,7 @@ where
     let len = (stride as usize * height as usize).min(f.get_data_size());
     // SAFETY: librealsense guarantees `get_data_size` bytes at `get_data` while the frame lives;
     // `len` is at most that and the slice is copied before `f` is released.
-    let data: Arc<[u8]> = unsafe { std::slice::from_raw_parts(f.get_data() as *const _ as *const u8, len) }.into();
+    let data = FrameBuf::copy_from_slice(unsafe { std::slice::from_raw_parts(f.get_data() as *const _ as *const u8, len) });
     Some(VideoFrame {
         stream,
         frame_number: f.frame_number(),
