@@ -291,8 +291,15 @@ impl DeviceWriter {
             // data-section CRC would hash every byte a second time for no reader's benefit.
             .calculate_data_section_crc(false)
             .chunk_size(Some(self.opts.chunk_bytes));
+        // A write of at least the buffer's capacity goes past it to the file; a smaller one is
+        // copied into it. Uncompressed chunks carry the frames as they are, so their buffer is
+        // smaller than any camera frame (a 424x240 IR frame is 100 KB): a frame goes from its
+        // own buffer to the file in one write, and the buffer gathers only the small records
+        // (IMU messages, record headers, indexes). A compressor's output comes in blocks of tens
+        // of KB, which the larger buffer gathers into fewer writes.
+        let buffer = if compression.is_none() { 64 << 10 } else { 1 << 20 };
         let writer = options
-            .create(BufWriter::with_capacity(1 << 20, file))
+            .create(BufWriter::with_capacity(buffer, file))
             .map_err(|e| self.mcap_err(&path, e))?;
         self.file = Some(OpenFile { path, writer, sync_handle, syncer, channel_ids: Vec::new(), first_log_ns: log_ns, bytes: 0 });
         self.files.push(name.to_string());
