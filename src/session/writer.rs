@@ -22,7 +22,7 @@ use crate::session::ros2::{self, encode, Qos};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Compression {
-    /// Raw chunks: the least CPU (about 1 CPU s per GB), the most disk (925 GB per hour at full load).
+    /// Raw chunks: the least CPU (about 0.5 CPU s per GB), the most disk (925 GB per hour at full load).
     #[default]
     None,
     /// zstd (level [`WriterOptions::zstd_level`], 1 by default): a real D435's colour and depth
