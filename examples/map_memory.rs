@@ -20,7 +20,7 @@ use std::time::Instant;
 
 use sensorbox::geodesy::EnuFrame;
 use sensorbox::geom::{Pose, Quat, Vec3};
-use sensorbox::mapping::build::{grid_budget_for, write_map, MapReport};
+use sensorbox::mapping::build::{grid_budget_for, write_map, MapFiles, MapReport};
 use sensorbox::reader::poses::{BoxPoses, PoseSource};
 use sensorbox::mapping::cloud::{voxel_position_f32, GroundEstimator};
 use sensorbox::mapping::voxel::{VoxelError, VoxelGrid, BYTES_PER_VOXEL};
@@ -137,7 +137,7 @@ fn main() {
         return;
     }
     let t1 = Instant::now();
-    write_map(&out, &finished, &poses, &mut report, false).unwrap();
+    write_map(&out, &finished, &poses, &mut report, MapFiles::default()).unwrap();
     let t_write = t1.elapsed().as_secs_f64();
     drop(finished);
     let written = dir_bytes(&out);

@@ -3,7 +3,7 @@
 
 use sensorbox::geodesy::EnuFrame;
 use sensorbox::geom::Vec3;
-use sensorbox::mapping::io::read_ply;
+use sensorbox::mapping::io::read_map;
 use sensorbox::rng::Rng;
 use sensorbox::sim::{layout::VineyardLayout, scene::Vineyard};
 
@@ -19,7 +19,10 @@ fn main() {
     let layout = VineyardLayout::paper_block(&mut root.fork("layout"));
     let scene = Vineyard::new(&layout, &mut root.fork("scene"));
     let sim_w = EnuFrame::new(layout.origin_lat_deg, layout.origin_lon_deg, layout.origin_height_m);
-    let cloud = read_ply(&std::path::Path::new(&args[1]).join("map.ply")).expect("map.ply");
+    // map.copc.laz (the default) or map.ply (`map --ply`), in ENU either way.
+    let dir = std::path::Path::new(&args[1]);
+    let file = ["map.copc.laz", "map.ply"].map(|f| dir.join(f)).into_iter().find(|p| p.is_file()).expect("map.copc.laz or map.ply in MAP_DIR");
+    let cloud = read_map(&file).expect("a readable map");
     let map_w = cloud.origin.expect("origin");
     let mut d: Vec<f64> = cloud
         .positions

@@ -5,7 +5,8 @@ Usage: python3 examples/map_speed.py BASELINE_BIN CANDIDATE_BIN SESSION [--reps 
 
 Each repetition runs the baseline, then the candidate (`taskset -c 0`, `RAYON_NUM_THREADS=1`),
 each writing its map into its own folder under DIR, and records the wall time and the CPU time
-(user + system, from the child's rusage). It then compares the two `map.ply` files: voxel counts
+(user + system, from the child's rusage). It then compares the two `map.ply` files (asked for
+with `--ply` from a binary whose default is `map.copc.laz`): voxel counts
 within 0.5 % and, over the voxels both hold (same 1 cm index), the centroid differences. Prints
 medians and ratios; exits 1 when the maps differ beyond those bounds (issue 18, item 3: "same
 voxels within 0.5 %, centroids within 1 mm"). Needs numpy.
@@ -43,8 +44,10 @@ def read_ply_xyz(path):
 def run(binary, session, out, poses):
     shutil.rmtree(out, ignore_errors=True)
     env = dict(os.environ, RAYON_NUM_THREADS="1", RUST_LOG="warn")
+    helptext = subprocess.run([binary, "map", "--help"], capture_output=True, text=True).stdout
+    ply = ["--ply"] if "--ply" in helptext else []
     t = time.perf_counter()
-    p = subprocess.Popen(["taskset", "-c", "0", binary, "map", session, "--out", out, "--poses", poses], env=env,
+    p = subprocess.Popen(["taskset", "-c", "0", binary, "map", session, "--out", out, "--poses", poses] + ply, env=env,
                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     _, status, usage = os.wait4(p.pid, 0)
     wall = time.perf_counter() - t

@@ -254,6 +254,12 @@ struct MapArgs {
     /// position with IMU orientation) or ground-truth (the simulator's truth).
     #[arg(long, default_value = "eif")]
     poses: sensorbox::reader::poses::PoseSource,
+    /// Also write map.las (plain LAS 1.4, the points of map.copc.laz uncompressed, ~6x its size).
+    #[arg(long)]
+    las: bool,
+    /// Also write map.ply (ENU about the origin, binary).
+    #[arg(long)]
+    ply: bool,
     /// Also write map.pcd (PCL).
     #[arg(long)]
     pcd: bool,
@@ -265,7 +271,8 @@ struct MapArgs {
 
 #[derive(clap::Args)]
 struct MeshArgs {
-    /// A map PLY (as `sensorbox map` writes).
+    /// A map as `sensorbox map` writes it: map.copc.laz (or map.las, map.ply); any COPC, LAZ,
+    /// LAS or PLY point cloud.
     map: PathBuf,
     #[arg(long)]
     out: PathBuf,

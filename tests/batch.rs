@@ -210,7 +210,7 @@ fn local_batch_matches_the_commands_by_hand_and_a_rerun_retries_only_the_failed_
     assert!(std::fs::read_to_string(dir.join("summary.md")).unwrap().contains("| d-bad |"));
 
     // Again: nothing done is touched; only the failed fusion is tried (and fails) again.
-    let kept = [sessions[0].join("map/map.ply"), sessions[1].join("eif.mcap"), sessions[2].join("fusion/.sensorbox-batch.json")].map(|p| (mtime(&p), p));
+    let kept = [sessions[0].join("map/map.copc.laz"), sessions[1].join("eif.mcap"), sessions[2].join("fusion/.sensorbox-batch.json")].map(|p| (mtime(&p), p));
     let bad_state = dir.join("state/00003-fuse.json");
     let before = std::fs::read_to_string(&bad_state).unwrap();
     let (_, report) = run_json(bin().args(["batch", "run", "--json"]).arg(&plan_path));
@@ -335,14 +335,14 @@ fn slurm_batch_runs_job_arrays_and_a_rerun_retries_only_the_failed_task() {
     }
 
     // Again: only the bad session's chunk is submitted; nothing done runs.
-    let kept = mtime(&sessions[1].join("map/map.ply"));
+    let kept = mtime(&sessions[1].join("map/map.copc.laz"));
     let (_, report) = slurm_run();
     assert_eq!((report["ran"].as_u64(), report["failed"].as_u64(), report["skipped"].as_u64(), report["up_to_date"].as_u64()), (Some(0), Some(1), Some(1), Some(6)), "{report}");
     assert_eq!(report["jobs"].as_array().unwrap().len(), 2, "{report}");
     let mut scripts: Vec<String> = std::fs::read_dir(dir.join("slurm")).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).filter(|n| n.ends_with(".sbatch")).collect();
     scripts.sort();
     assert_eq!(scripts, ["fuse-1.sbatch", "map-1.sbatch"]);
-    assert_eq!(mtime(&sessions[1].join("map/map.ply")), kept);
+    assert_eq!(mtime(&sessions[1].join("map/map.copc.laz")), kept);
     assert_first_run(&status(&plan_path));
 
     // Everything repaired and done: a run submits nothing.

@@ -1,5 +1,6 @@
 //! `sensorbox map` and `sensorbox mesh` end to end on simulated sessions: the binary on a
-//! recorded session, its files read back by independent readers (Python plyfile and laspy),
+//! recorded session, its files read back by independent readers (Python plyfile, laspy with
+//! lazrs for COPC, and the copc-rs crate's reader),
 //! the Gazebo model parsed by libsdformat, and the map's distance to the simulator's true
 //! surfaces with ground-truth, GNSS-only and fused poses.
 
@@ -10,7 +11,7 @@ use std::sync::OnceLock;
 use sensorbox::config::{BoxConfig, SimProfile};
 use sensorbox::geodesy::EnuFrame;
 use sensorbox::geom::Vec3;
-use sensorbox::mapping::io::read_ply;
+use sensorbox::mapping::io::{read_map, read_ply};
 use sensorbox::sim::layout::VineyardLayout;
 use sensorbox::rng::Rng;
 use sensorbox::sim::run::{run, SimOptions};
@@ -46,12 +47,17 @@ fn sensorbox(args: &[&str]) -> std::process::Output {
 }
 
 fn python() -> Option<PathBuf> {
+    python_with("plyfile, laspy, numpy")
+}
+
+/// The test venv's python3 if it imports `modules`; else a logged skip.
+fn python_with(modules: &str) -> Option<PathBuf> {
     let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join("target/test-venv/bin/python3");
-    let ok = venv.is_file() && Command::new(&venv).args(["-c", "import plyfile, laspy, numpy"]).status().is_ok_and(|s| s.success());
+    let ok = venv.is_file() && Command::new(&venv).args(["-c", &format!("import {modules}")]).status().is_ok_and(|s| s.success());
     if ok {
         Some(venv)
     } else {
-        sensorbox_test_support::skip("no target/test-venv with plyfile and laspy (tests/run-all.sh installs it): the independent-reader checks did not run");
+        sensorbox_test_support::skip(&format!("no target/test-venv with {modules} (tests/run-all.sh installs it): the independent-reader checks did not run"));
         None
     }
 }
@@ -69,8 +75,8 @@ fn quality_every(map_dir: &Path, seed: u64, step: usize) -> (f64, f64, usize) {
     let layout = VineyardLayout::paper_block(&mut root.fork("layout"));
     let scene = Vineyard::new(&layout, &mut root.fork("scene"));
     let sim_w = EnuFrame::new(layout.origin_lat_deg, layout.origin_lon_deg, layout.origin_height_m);
-    let cloud = read_ply(&map_dir.join("map.ply")).unwrap();
-    let map_w = cloud.origin.expect("map.ply names its ENU origin");
+    let cloud = read_map(&map_dir.join("map.copc.laz")).unwrap();
+    let map_w = cloud.origin.expect("map.copc.laz names its ENU origin");
     let same = (map_w.lat_deg - sim_w.lat_deg).abs() < 1e-12 && (map_w.lon_deg - sim_w.lon_deg).abs() < 1e-12 && (map_w.height_m - sim_w.height_m).abs() < 1e-9;
     let mut d: Vec<f64> = cloud
         .positions
@@ -106,10 +112,10 @@ fn map_json(out: &Path) -> serde_json::Value {
 fn ground_truth_poses_map_the_true_surfaces_and_independent_readers_agree() {
     let s = session();
     let out = tempfile::tempdir().unwrap();
-    let o = map(s, out.path(), &["--poses", "ground-truth", "--pcd"]);
+    let o = map(s, out.path(), &["--poses", "ground-truth", "--las", "--ply", "--pcd"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let report = map_json(out.path());
-    for f in ["map.ply", "map.las", "map.pcd", "map_rgb.png", "map_grvi.png", "map_elevation.png", "map_path.csv"] {
+    for f in ["map.copc.laz", "map.ply", "map.las", "map.pcd", "map_rgb.png", "map_grvi.png", "map_elevation.png", "map_path.csv"] {
         assert!(out.path().join(f).is_file(), "{f} missing");
     }
     let (mean, p95, n) = quality(out.path(), s.seed);
@@ -162,6 +168,131 @@ print(json.dumps({
     assert!((lz - pz - 80.0).abs() < 0.05, "{lz} vs {pz}");
 }
 
+/// The default map file, map.copc.laz, holds what map.las holds (same points, colours, extra
+/// fields, CRS) in COPC 1.0: read by the las crate (its LAZ points against map.las, and every
+/// point inside the octree node the COPC hierarchy EVLR gives its chunk, by the spec's node
+/// bounds) and by laspy with lazrs (the points, and laspy's COPC reader's octree queries);
+/// `mesh` names the file when it is cut short or garbage. (copc-rs 0.5's reader would be a
+/// third reader, but it does not build against las >= 0.9.9.)
+#[test]
+fn the_copc_map_holds_the_las_map_and_independent_readers_agree() {
+    let s = session();
+    let out = tempfile::tempdir().unwrap();
+    let o = map(s, out.path(), &["--poses", "ground-truth", "--las", "--ply"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let voxels = map_json(out.path())["voxels"].as_u64().unwrap() as usize;
+    let (copc_path, las_path) = (out.path().join("map.copc.laz"), out.path().join("map.las"));
+    type Rec = ([i32; 3], [u16; 3]);
+    let read = |path: &Path| -> (las::Header, Vec<Rec>) {
+        let mut r = las::Reader::from_path(path).unwrap();
+        let h = r.header().clone();
+        let t = *h.transforms();
+        let raw = |t: &las::Transform, v: f64| t.inverse(v).unwrap();
+        let pts = r.points().map(|p| p.unwrap()).map(|p| ([raw(&t.x, p.x), raw(&t.y, p.y), raw(&t.z, p.z)], p.color.map(|c| [c.red, c.green, c.blue]).unwrap())).collect();
+        (h, pts)
+    };
+    let (lh, mut las_points) = read(&las_path);
+    let (ch, copc_points) = read(&copc_path);
+    assert_eq!((ch.number_of_points() as usize, copc_points.len(), las_points.len()), (voxels, voxels, voxels));
+    assert_eq!(ch.bounds(), lh.bounds());
+    // The octree: every point lies in its node's cube (info VLR centre and half size, halved
+    // per level), the chunks follow each other in file order.
+    let info = ch.vlrs().iter().find(|v| v.user_id == "copc" && v.record_id == 1).expect("COPC info VLR").data.clone();
+    let f = |i: usize| f64::from_le_bytes(info[8 * i..8 * i + 8].try_into().unwrap());
+    let (centre, half) = ([f(0), f(1), f(2)], f(3));
+    let page = &ch.evlrs().iter().find(|v| v.user_id == "copc" && v.record_id == 1000).expect("hierarchy EVLR").data;
+    let i32_at = |b: &[u8], i: usize| i32::from_le_bytes(b[i..i + 4].try_into().unwrap());
+    let mut nodes: Vec<(u64, [i32; 4], usize)> = page.chunks_exact(32).map(|e| (u64::from_le_bytes(e[16..24].try_into().unwrap()), [i32_at(e, 0), i32_at(e, 4), i32_at(e, 8), i32_at(e, 12)], i32_at(e, 28) as usize)).collect();
+    nodes.sort_by_key(|n| n.0);
+    assert_eq!(nodes.iter().map(|n| n.2).sum::<usize>(), voxels);
+    let keys: std::collections::HashSet<[i32; 4]> = nodes.iter().map(|n| n.1).collect();
+    let t = *ch.transforms();
+    let mut at = 0;
+    for (_, [level, x, y, z], count) in &nodes {
+        if *level > 0 {
+            assert!(keys.contains(&[level - 1, x / 2, y / 2, z / 2]), "node {level}-{x}-{y}-{z} has no parent");
+        }
+        let side = 2.0 * half / (1 << level) as f64;
+        let lo = [x, y, z].map(|v| *v as f64 * side);
+        for (p, _) in &copc_points[at..at + count] {
+            let v = [t.x.direct(p[0]), t.y.direct(p[1]), t.z.direct(p[2])];
+            for k in 0..3 {
+                let rel = v[k] - (centre[k] - half);
+                assert!(rel >= lo[k] - 1e-6 && rel <= lo[k] + side + 1e-6, "point {v:?} outside node {level}-{x}-{y}-{z}");
+            }
+        }
+        at += count;
+    }
+    let root = nodes.iter().find(|n| n.1 == [0, 0, 0, 0]).expect("a root node").2;
+    assert!(root > 100 && root < voxels / 4, "root node: {root} of {voxels} points");
+    let mut copc_points = copc_points;
+    las_points.sort_unstable();
+    copc_points.sort_unstable();
+    assert!(las_points == copc_points, "map.copc.laz and map.las hold different points");
+    // Read back to ENU as mesh does: the PLY's points to the LAS scale.
+    let (enu, ply) = (read_map(&copc_path).unwrap(), read_ply(&out.path().join("map.ply")).unwrap());
+    assert_eq!(enu.positions.len(), ply.positions.len());
+    for k in 0..3 {
+        let stats = |v: &[[f32; 3]]| v.iter().fold((f64::INFINITY, f64::NEG_INFINITY, 0.0), |(a, b, m), p| (a.min(p[k] as f64), b.max(p[k] as f64), m + p[k] as f64 / v.len() as f64));
+        let (a, b) = (stats(&enu.positions), stats(&ply.positions));
+        assert!((a.0 - b.0).abs() < 2e-3 && (a.1 - b.1).abs() < 2e-3 && (a.2 - b.2).abs() < 1e-3, "axis {k}: {a:?} vs {b:?}");
+    }
+
+    if let Some(py) = python_with("laspy, lazrs, numpy") {
+        let script = r#"
+import sys, json, numpy as np, laspy
+d = sys.argv[1]
+c = laspy.read(d + "/map.copc.laz")
+l = laspy.read(d + "/map.las")
+wkt = lambda f: [r.string for r in f.header.vlrs if r.user_id == "LASF_Projection" and r.record_id == 2112]
+key = lambda f: np.lexsort((np.asarray(f.blue), np.asarray(f.green), np.asarray(f.red), np.asarray(f.Z), np.asarray(f.Y), np.asarray(f.X)))
+kc, kl = key(c), key(l)
+same = lambda name: bool(np.array_equal(np.asarray(c[name])[kc], np.asarray(l[name])[kl]))
+with laspy.CopcReader.open(d + "/map.copc.laz") as r:
+    queried = len(r.query())
+    lo, hi = c.header.mins, c.header.maxs
+    box = laspy.Bounds(mins=np.array([lo[0] + 0.3 * (hi[0] - lo[0]), lo[1] - 1]), maxs=np.array([lo[0] + 0.6 * (hi[0] - lo[0]), hi[1] + 1]))
+    in_box = len(r.query(bounds=box))
+    # The las file's points in the box, compared as laspy compares (scaled integers).
+    X = np.asarray(l.X)
+    m0, m1 = [int(np.round((v - l.header.offsets[0]) / l.header.scales[0])) for v in (box.mins[0], box.maxs[0])]
+    truly_in_box = int(np.count_nonzero((X >= m0) & (X <= m1)))
+print(json.dumps({
+  "points": int(c.header.point_count), "las_points": int(l.header.point_count),
+  "format": int(c.header.point_format.id), "version": str(c.header.version),
+  "first_vlr": [c.header.vlrs[0].user_id, c.header.vlrs[0].record_id],
+  "mins_same": bool(np.allclose(c.header.mins, l.header.mins, atol=1e-9)), "maxs_same": bool(np.allclose(c.header.maxs, l.header.maxs, atol=1e-9)),
+  "mins_true": bool(np.allclose(c.header.mins, [c.x.min(), c.y.min(), c.z.min()], atol=1e-9)),
+  "xyz_rgb_same": all(same(n) for n in ["X", "Y", "Z", "red", "green", "blue"]),
+  "extra_same": same("GRVI") and same("height_above_ground"),
+  "wkt_same": wkt(c) == wkt(l) and len(wkt(c)) == 1 and wkt(c)[0].startswith("PROJCS["),
+  "queried": queried, "in_box": in_box, "truly_in_box": truly_in_box,
+}))
+"#;
+        let o = Command::new(&py).args(["-c", script, out.path().to_str().unwrap()]).output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        eprintln!("{v}");
+        assert_eq!((v["points"].as_u64(), v["las_points"].as_u64(), v["queried"].as_u64()), (Some(voxels as u64), Some(voxels as u64), Some(voxels as u64)), "{v}");
+        assert_eq!((v["format"].as_u64(), v["version"].as_str()), (Some(7), Some("1.4")));
+        assert_eq!(v["first_vlr"], serde_json::json!(["copc", 1]), "the COPC info VLR comes first");
+        assert!(v["truly_in_box"].as_u64().unwrap() > 1000 && v["in_box"] == v["truly_in_box"], "laspy's box query through the octree: {v}");
+        for f in ["mins_same", "maxs_same", "mins_true", "xyz_rgb_same", "extra_same", "wkt_same"] {
+            assert_eq!(v[f], true, "{f}: {v}");
+        }
+    }
+
+    // Cut short and garbage: mesh fails naming the file.
+    let bytes = std::fs::read(&copc_path).unwrap();
+    let bad = out.path().join("bad.copc.laz");
+    for (what, data) in [("truncated", bytes[..bytes.len() / 2].to_vec()), ("header only", bytes[..400].to_vec()), ("garbage", [b"LASF".as_slice(), &[0x5a; 5000]].concat())] {
+        std::fs::write(&bad, &data).unwrap();
+        let o = sensorbox(&["mesh", bad.to_str().unwrap(), "--out", out.path().join("mesh").to_str().unwrap()]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains("bad.copc.laz") && !err.contains("panicked"), "{what}: {err}");
+    }
+}
+
 /// The issue's goals with fused poses: mean <= 2 cm and p95 <= 5 cm from the true surfaces,
 /// on the box's camera resolution (profile `full6`: 848x480, the full profile's optics and depth
 /// noise, at 6 fps so that CI can render 30 s of it), seed 23, the start of the loop with the RTK
@@ -207,7 +338,7 @@ fn a_map_that_spills_to_disk_equals_the_map_held_in_memory() {
     let s = session();
     let (mem, disk) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
     for (out, extra) in [(mem.path(), vec![]), (disk.path(), vec!["--max-memory-gb", "1.0"])] {
-        let mut args = vec!["--poses", "ground-truth", "--pcd"];
+        let mut args = vec!["--poses", "ground-truth", "--las", "--ply", "--pcd"];
         args.extend(extra);
         let o = map(s, out, &args);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -282,7 +413,8 @@ fn mesh_and_gazebo_model_from_a_map() {
     let o = map(s, &m, &["--poses", "ground-truth", "--cameras", "cam_front", "--every", "4", "--voxel", "0.02"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let out = tmp.path().join("mesh");
-    let o = sensorbox(&["mesh", m.join("map.ply").to_str().unwrap(), "--out", out.to_str().unwrap(), "--gazebo", "vineyard_test"]);
+    // The default map file, COPC.
+    let o = sensorbox(&["mesh", m.join("map.copc.laz").to_str().unwrap(), "--out", out.to_str().unwrap(), "--gazebo", "vineyard_test"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("mesh.json")).unwrap()).unwrap();
     eprintln!("{report}");

@@ -31,7 +31,7 @@ venv=target/test-venv
 if [ ! -x "$venv/bin/python3" ]; then python3 -m venv "$venv"; fi
 "$venv/bin/python3" -m pip install --quiet --disable-pip-version-check \
   mcap==1.6.0 mcap-ros2-support==0.6.0 rosbags==0.11.9 websockets==15.0.1 \
-  plyfile==1.1.5 laspy==2.7.0 numpy==2.4.6
+  plyfile==1.1.5 laspy==2.7.0 lazrs==0.8.2 numpy==2.4.6
 # playwright-core only (no browser download: it drives /usr/bin/chromium), from the lock file.
 [ -d tests/browser/node_modules/playwright-core ] || (cd tests/browser && npm ci --no-audit --no-fund --quiet)
 export PATH="$PWD/$venv/bin:$PATH"

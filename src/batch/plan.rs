@@ -414,7 +414,7 @@ fn stage_task(s: &PlannedSession, m: &ManifestFacts, st: Stage, args: &[String],
             }
             (inp, Vec::new(), dir.clone(), 2048 + 512 * cpus as u64)
         }
-        Stage::Mesh => (vec![dir.join("map").join("map.ply")], Vec::new(), dir.join("map").join("map.ply"), 4096),
+        Stage::Mesh => (vec![dir.join("map").join("map.copc.laz")], Vec::new(), dir.join("map").join("map.copc.laz"), 4096),
         Stage::Recover => unreachable!("planned by recover_task"),
     };
     inputs.push(session_toml);

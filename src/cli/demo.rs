@@ -81,8 +81,8 @@ pub(crate) fn demo(out: PathBuf, duration: f64, profile: SimProfile, seed: u64) 
         use sensorbox::{mapping::build, reader::poses::PoseSource};
         let poses = if session.join(sensorbox::reader::session::FUSED_TRAJECTORY_FILE).is_file() { PoseSource::Eif } else { PoseSource::RtkImu };
         let map_dir = session.join("map");
-        let map_report = build::make_map(&session, &map_dir, &build::MapOptions { poses, ..Default::default() }, false)?;
-        println!("\nmap ({} poses): {} voxels in {} (map.ply, map.las, map_rgb.png, map_grvi.png, map_elevation.png)", poses.as_str(), map_report.voxels, map_dir.display());
+        let map_report = build::make_map(&session, &map_dir, &build::MapOptions { poses, ..Default::default() }, build::MapFiles::default())?;
+        println!("\nmap ({} poses): {} voxels in {} (map.copc.laz, map_rgb.png, map_grvi.png, map_elevation.png)", poses.as_str(), map_report.voxels, map_dir.display());
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -14,7 +14,7 @@ pub(crate) fn parse_range(s: &str) -> Result<(f64, f64)> {
 }
 
 pub(crate) fn map_cmd(a: &MapArgs) -> Result<ExitCode> {
-    use sensorbox::mapping::build::{grid_budget_for, make_map, MapOptions};
+    use sensorbox::mapping::build::{grid_budget_for, make_map, MapFiles, MapOptions};
     let (min_range_m, max_range_m) = parse_range(&a.range)?;
     if !(a.max_memory_gb.is_finite() && a.max_memory_gb > 0.0) {
         bail!("--max-memory-gb {}: must be positive", a.max_memory_gb);
@@ -32,7 +32,7 @@ pub(crate) fn map_cmd(a: &MapArgs) -> Result<ExitCode> {
         memory_budget: grid_budget_for((a.max_memory_gb * (1u64 << 30) as f64) as usize),
         ..MapOptions::default()
     };
-    let report = make_map(&a.session, &a.out, &opts, a.pcd)?;
+    let report = make_map(&a.session, &a.out, &opts, MapFiles { las: a.las, ply: a.ply, pcd: a.pcd })?;
     let spilled = if report.spill_runs > 0 { format!(", the grid spilled {} runs ({:.1} GB)", report.spill_runs, report.spill_bytes as f64 / 1e9) } else { String::new() };
     println!("map: {} voxels from {} points ({} poses) in {}{spilled}", report.voxels, report.points_in, report.poses, a.out.display());
     Ok(ExitCode::SUCCESS)

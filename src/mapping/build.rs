@@ -79,17 +79,30 @@ impl Default for MapOptions {
 /// Default total memory target of `sensorbox map` (`--max-memory-gb`).
 pub const DEFAULT_MEMORY: usize = 3 << 30;
 
-/// Bytes each map voxel takes in the output files: PLY 23, LAS 44, PCD 16 when asked for.
-fn output_bytes_per_voxel(pcd: bool) -> u64 {
-    23 + 44 + if pcd { 16 } else { 0 }
+/// The map files `write_map` writes besides `map.copc.laz` (always written).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct MapFiles {
+    /// `map.las`: plain LAS 1.4, the COPC file's points uncompressed in voxel order.
+    pub las: bool,
+    /// `map.ply`: ENU about the origin, as `sensorbox mesh` and CloudCompare read it.
+    pub ply: bool,
+    /// `map.pcd` (PCL).
+    pub pcd: bool,
+}
+
+/// Bytes each map voxel takes on disk while the files are written: COPC at most 12 (about
+/// 7 measured, BENCHMARKS.md) plus its sort runs (32, removed at the end; none below 4 M
+/// points), LAS 44, PLY 23, PCD 16 when asked for.
+fn output_bytes_per_voxel(files: MapFiles) -> u64 {
+    12 + 32 + if files.las { 44 } else { 0 } + if files.ply { 23 } else { 0 } + if files.pcd { 16 } else { 0 }
 }
 
 /// Checks that the voxels projected for the whole session fit on the disk of `dir`: the runs
 /// still to spill and the output files. `done` of `total` depth frames gave `records` voxel
 /// records so far (`spilled` bytes of them already on disk).
-fn check_disk(dir: &Path, voxel_m: f64, records: u64, spilled: u64, done: u64, total: u64, pcd: bool) -> Result<(), MappingError> {
+fn check_disk(dir: &Path, voxel_m: f64, records: u64, spilled: u64, done: u64, total: u64, files: MapFiles) -> Result<(), MappingError> {
     let Some(free) = crate::disk::free_bytes(dir) else { return Ok(()) };
-    match disk_shortfall(free, records, spilled, done, total, pcd) {
+    match disk_shortfall(free, records, spilled, done, total, files) {
         None => Ok(()),
         Some((projected, need)) => Err(MappingError::DiskTooSmall {
             dir: dir.into(),
@@ -103,9 +116,9 @@ fn check_disk(dir: &Path, voxel_m: f64, records: u64, spilled: u64, done: u64, t
 }
 
 /// (projected voxels, bytes still needed) when they exceed `free`.
-fn disk_shortfall(free: u64, records: u64, spilled: u64, done: u64, total: u64, pcd: bool) -> Option<(f64, f64)> {
+fn disk_shortfall(free: u64, records: u64, spilled: u64, done: u64, total: u64, files: MapFiles) -> Option<(f64, f64)> {
     let projected = records as f64 * total as f64 / done.max(1) as f64;
-    let need = projected * (RUN_RECORD_BYTES as u64 + output_bytes_per_voxel(pcd)) as f64 - spilled as f64;
+    let need = projected * (RUN_RECORD_BYTES as u64 + output_bytes_per_voxel(files)) as f64 - spilled as f64;
     (need > free as f64).then_some((projected, need))
 }
 
@@ -209,9 +222,9 @@ struct Job {
 
 /// Builds the voxel grid of a session; the finished grid and the poses it used. With
 /// `opts.spill_dir` the grid spills there beyond its budget, and the projected size of the
-/// map is checked against that disk's free space as frames go by (`pcd`: map.pcd will be
-/// written too).
-pub fn build_map(dir: &Path, opts: &MapOptions, pcd: bool) -> Result<(FinishedGrid, BoxPoses, MapReport), MappingError> {
+/// map is checked against that disk's free space as frames go by (`files`: the files that
+/// will be written).
+pub fn build_map(dir: &Path, opts: &MapOptions, files: MapFiles) -> Result<(FinishedGrid, BoxPoses, MapReport), MappingError> {
     if !(opts.voxel_m.is_finite() && opts.voxel_m > 0.0) {
         return Err(MappingError::Voxel(super::voxel::VoxelError::BadSize(opts.voxel_m)));
     }
@@ -285,7 +298,7 @@ pub fn build_map(dir: &Path, opts: &MapOptions, pcd: bool) -> Result<(FinishedGr
                 // after the other; the grid counts a voxel once per run, so it errs large).
                 if let Some(d) = &opts.spill_dir {
                     if total_frames > 0 && frames_done.is_multiple_of(64) && frames_done * 20 >= total_frames {
-                        check_disk(d, opts.voxel_m, grid.records(), grid.spilled_bytes(), frames_done, total_frames, pcd)?;
+                        check_disk(d, opts.voxel_m, grid.records(), grid.spilled_bytes(), frames_done, total_frames, files)?;
                     }
                 }
             }
@@ -362,14 +375,14 @@ pub fn build_map(dir: &Path, opts: &MapOptions, pcd: bool) -> Result<(FinishedGr
     Ok((grid, poses, report))
 }
 
-/// Points handed to the LAS writer at once (projected to UTM over all cores).
+/// Points handed to the LAS and COPC writers at once (projected to UTM over all cores).
 const OUTPUT_CHUNK: usize = 1 << 20;
 
-/// Writes the map files into `out`: `map.ply`, `map.las`, optional `map.pcd`, the three
-/// top-view renders, `map_path.csv` (where the box was) and `map.json` (the report). Reads the
-/// grid twice: count, bounds and ground first (the file headers and the heights need them),
-/// then every point into every output at once.
-pub fn write_map(out: &Path, grid: &FinishedGrid, poses: &BoxPoses, report: &mut MapReport, pcd: bool) -> Result<(), MappingError> {
+/// Writes the map files into `out`: `map.copc.laz`, the optional `map.las`, `map.ply` and
+/// `map.pcd`, the three top-view renders, `map_path.csv` (where the box was) and `map.json`
+/// (the report). Reads the grid twice: count, bounds and ground first (the file headers, the
+/// octree and the heights need them), then every point into every output at once.
+pub fn write_map(out: &Path, grid: &FinishedGrid, poses: &BoxPoses, report: &mut MapReport, files: MapFiles) -> Result<(), MappingError> {
     std::fs::create_dir_all(out).map_err(|source| io::MapIoError::Io { path: out.into(), source })?;
     let size = grid.voxel_size();
     let mut n = 0u64;
@@ -393,41 +406,56 @@ pub fn write_map(out: &Path, grid: &FinishedGrid, poses: &BoxPoses, report: &mut
     report.ground_cells = ground.cells();
     // Only the files are still to write (the runs, if any, are on disk already).
     if let Some(free) = crate::disk::free_bytes(out) {
-        let need = n * output_bytes_per_voxel(pcd);
+        let need = n * output_bytes_per_voxel(files);
         if need > free {
             return Err(MappingError::DiskTooSmall { dir: out.into(), voxel_m: size, voxels: n as f64, need_gb: need as f64 / 1e9, free_gb: free as f64 / 1e9, basis: "the finished grid".into() });
         }
     }
     let mut ground = ground.finish();
     let o = &poses.origin;
-    let mut ply = io::PlyWriter::create(&out.join("map.ply"), n, o)?;
-    let mut las = io::LasWriter::create(&out.join("map.las"), n, o)?;
-    let mut pcd_w = if pcd { Some(io::PcdWriter::create(&out.join("map.pcd"), n)?) } else { None };
+    let mut copc = super::copc::CopcWriter::create(&out.join("map.copc.laz"), n, o, lo, hi, size, out)?;
+    let mut las = if files.las { Some(io::LasWriter::create(&out.join("map.las"), n, o)?) } else { None };
+    let mut ply = if files.ply { Some(io::PlyWriter::create(&out.join("map.ply"), n, o)?) } else { None };
+    let mut pcd_w = if files.pcd { Some(io::PcdWriter::create(&out.join("map.pcd"), n)?) } else { None };
     let pixel = (report.voxel_m * 2.0).max(0.01);
     let mut renderer = TopRenderer::new(lo, hi, pixel, 2.5);
     let mut chunk: Vec<MapPoint> = Vec::with_capacity(OUTPUT_CHUNK.min(n as usize));
     grid.try_for_each(|v| {
         let position = voxel_position_f32(&v, size);
         let p = MapPoint { position, rgb: v.rgb, grvi: grvi(v.rgb), height: ground.height(position) };
-        ply.push(&p)?;
+        if let Some(w) = ply.as_mut() {
+            w.push(&p)?;
+        }
         if let Some(w) = pcd_w.as_mut() {
             w.push(&p)?;
         }
         renderer.add(&p);
         chunk.push(p);
         if chunk.len() == OUTPUT_CHUNK {
-            las.push_chunk(&chunk)?;
+            copc.push_chunk(&chunk)?;
+            if let Some(w) = las.as_mut() {
+                w.push_chunk(&chunk)?;
+            }
             chunk.clear();
         }
         Ok::<(), MappingError>(())
     })?;
-    las.push_chunk(&chunk)?;
+    copc.push_chunk(&chunk)?;
+    if let Some(w) = las.as_mut() {
+        w.push_chunk(&chunk)?;
+    }
     drop(chunk);
-    ply.finish()?;
-    report.outputs.push("map.ply".into());
-    let zone = las.finish()?;
+    let zone = copc.finish()?;
     report.utm_epsg = Some(zone.epsg());
-    report.outputs.push("map.las".into());
+    report.outputs.push("map.copc.laz".into());
+    if let Some(w) = las {
+        w.finish()?;
+        report.outputs.push("map.las".into());
+    }
+    if let Some(w) = ply {
+        w.finish()?;
+        report.outputs.push("map.ply".into());
+    }
     if let Some(w) = pcd_w {
         w.finish()?;
         report.outputs.push("map.pcd".into());
@@ -456,11 +484,11 @@ pub fn write_map(out: &Path, grid: &FinishedGrid, poses: &BoxPoses, report: &mut
 
 /// `sensorbox map`: the grid of `session` (spilling into `out` beyond the budget), then its
 /// files in `out`.
-pub fn make_map(session: &Path, out: &Path, opts: &MapOptions, pcd: bool) -> Result<MapReport, MappingError> {
+pub fn make_map(session: &Path, out: &Path, opts: &MapOptions, files: MapFiles) -> Result<MapReport, MappingError> {
     std::fs::create_dir_all(out).map_err(|source| io::MapIoError::Io { path: out.into(), source })?;
     let opts = MapOptions { spill_dir: Some(out.to_path_buf()), ..opts.clone() };
-    let (grid, poses, mut report) = build_map(session, &opts, pcd)?;
-    write_map(out, &grid, &poses, &mut report, pcd)?;
+    let (grid, poses, mut report) = build_map(session, &opts, files)?;
+    write_map(out, &grid, &poses, &mut report, files)?;
     Ok(report)
 }
 
@@ -470,17 +498,20 @@ mod tests {
 
     #[test]
     fn the_disk_check_projects_the_voxels_to_the_whole_session() {
-        // 1 M voxel records from a tenth of the frames: 10 M projected, 89 or 105 bytes each.
-        let per = (RUN_RECORD_BYTES as u64 + 67) as f64;
-        assert_eq!(disk_shortfall(1 << 40, 1_000_000, 0, 100, 1000, false), None);
-        let (projected, need) = disk_shortfall(100_000_000, 1_000_000, 0, 100, 1000, false).unwrap();
+        // 1 M voxel records from a tenth of the frames: 10 M projected, 22 + 44 bytes each
+        // (COPC and its sort runs), 44 more with map.las, 16 with map.pcd.
+        let copc = MapFiles::default();
+        let per = (RUN_RECORD_BYTES as u64 + 44) as f64;
+        assert_eq!(disk_shortfall(1 << 40, 1_000_000, 0, 100, 1000, copc), None);
+        let (projected, need) = disk_shortfall(100_000_000, 1_000_000, 0, 100, 1000, copc).unwrap();
         assert_eq!(projected, 1e7);
         assert!((need - 1e7 * per).abs() < 1.0);
         // What is spilled already is on the disk, not still needed.
-        let (_, need2) = disk_shortfall(100_000_000, 1_000_000, 22_000_000, 100, 1000, false).unwrap();
+        let (_, need2) = disk_shortfall(100_000_000, 1_000_000, 22_000_000, 100, 1000, copc).unwrap();
         assert!((need - need2 - 22e6).abs() < 1.0);
-        assert!(disk_shortfall(1_000_000_000, 1_000_000, 0, 100, 1000, true).is_some(), "map.pcd adds 16 bytes a voxel");
-        assert_eq!(disk_shortfall(1_100_000_000, 1_000_000, 0, 100, 1000, true), None);
+        let pcd = MapFiles { pcd: true, ..copc };
+        assert!(disk_shortfall(670_000_000, 1_000_000, 0, 100, 1000, pcd).is_some(), "map.pcd adds 16 bytes a voxel");
+        assert_eq!(disk_shortfall(670_000_000, 1_000_000, 0, 100, 1000, copc), None);
     }
 
     #[test]

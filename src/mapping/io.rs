@@ -21,13 +21,25 @@ pub enum MapIoError {
     },
     #[error("{path}: not a PLY file this reader handles: {reason}")]
     Ply { path: PathBuf, reason: String },
+    #[error("{path}: LAZ compression: {source}")]
+    Laz {
+        path: PathBuf,
+        #[source]
+        source: laz::LasZipError,
+    },
+    #[error("{path}: not a LAS/LAZ/COPC file this reader handles, or cut short: {source}")]
+    Las {
+        path: PathBuf,
+        #[source]
+        source: las::Error,
+    },
 }
 
-fn io(path: &Path) -> impl Fn(std::io::Error) -> MapIoError + '_ {
+pub(super) fn io(path: &Path) -> impl Fn(std::io::Error) -> MapIoError + '_ {
     move |source| MapIoError::Io { path: path.to_path_buf(), source }
 }
 
-fn create(path: &Path) -> Result<BufWriter<std::fs::File>, MapIoError> {
+pub(super) fn create(path: &Path) -> Result<BufWriter<std::fs::File>, MapIoError> {
     Ok(BufWriter::with_capacity(1 << 20, std::fs::File::create(path).map_err(io(path))?))
 }
 
@@ -67,11 +79,59 @@ impl PlyWriter {
 }
 
 /// Flushes and syncs a point file whose header promised `expected` points.
-fn finish_points(w: BufWriter<std::fs::File>, path: &Path, expected: u64, written: u64) -> Result<(), MapIoError> {
+pub(super) fn finish_points(w: BufWriter<std::fs::File>, path: &Path, expected: u64, written: u64) -> Result<(), MapIoError> {
     if written != expected {
         return Err(MapIoError::Io { path: path.into(), source: std::io::Error::other(format!("{written} points written where the header says {expected}")) });
     }
     w.into_inner().map_err(|e| MapIoError::Io { path: path.into(), source: e.into_error() })?.sync_all().map_err(io(path))
+}
+
+/// Reads a map's points for `mesh`: COPC, LAZ or LAS (by their `LASF` signature), else PLY.
+/// LAS coordinates go back to ENU about the origin the map names in its `sensorbox` VLR (the
+/// frame of the PLY and of `map_path.csv`); a LAS file without one is read about its header
+/// offset (no origin: the mesh is then in that shifted frame).
+pub fn read_map(path: &Path) -> Result<PlyCloud, MapIoError> {
+    let mut magic = [0u8; 4];
+    let n = std::fs::File::open(path).and_then(|mut f| f.read(&mut magic)).map_err(io(path))?;
+    if n == 4 && &magic == b"LASF" {
+        read_las(path)
+    } else {
+        read_ply(path)
+    }
+}
+
+fn read_las(path: &Path) -> Result<PlyCloud, MapIoError> {
+    use las::Reader;
+    let las_err = |source| MapIoError::Las { path: path.to_path_buf(), source };
+    let mut reader = Reader::from_path(path).map_err(las_err)?;
+    let header = reader.header().clone();
+    let origin = header.all_vlrs().find(|v| v.user_id == ORIGIN_VLR_USER && v.record_id == ORIGIN_VLR_RECORD).and_then(|v| parse_origin(&v.data));
+    let offset = [header.transforms().x.offset, header.transforms().y.offset, header.transforms().z.offset];
+    let n = header.number_of_points() as usize;
+    let mut positions = Vec::with_capacity(n);
+    let mut rgb = header.point_format().has_color.then(|| Vec::with_capacity(n));
+    let mut utm = Vec::with_capacity(if origin.is_some() { n } else { 0 });
+    for p in reader.points() {
+        let p = p.map_err(las_err)?;
+        if origin.is_some() {
+            utm.push([p.x, p.y, p.z]);
+        } else {
+            positions.push([(p.x - offset[0]) as f32, (p.y - offset[1]) as f32, (p.z - offset[2]) as f32]);
+        }
+        if let (Some(out), Some(c)) = (rgb.as_mut(), p.color) {
+            out.push([c.red, c.green, c.blue].map(|v| (v >> 8) as u8));
+        }
+    }
+    if let Some(o) = &origin {
+        positions = super::utm::utm_to_enu(&utm, o).into_iter().map(|p| p.map(|v| v as f32)).collect();
+    }
+    Ok(PlyCloud { positions, rgb, origin })
+}
+
+fn parse_origin(data: &[u8]) -> Option<EnuFrame> {
+    let text = std::str::from_utf8(data).ok()?.trim_end_matches('\0');
+    let v: Vec<f64> = text.split_whitespace().filter_map(|w| w.parse().ok()).collect();
+    (v.len() == 3 && text.starts_with("enu_origin")).then(|| EnuFrame::new(v[0], v[1], v[2]))
 }
 
 /// Reads the vertex element of a binary little-endian or ASCII PLY file (any property list;
@@ -85,8 +145,10 @@ pub fn read_ply(path: &Path) -> Result<PlyCloud, MapIoError> {
 
 
 /// Byte offset of the bounds (max x, min x, max y, min y, max z, min z) in a LAS 1.4 header.
-const LAS_BOUNDS_AT: u64 = 179;
-const LAS_SCALE: f64 = 0.001;
+pub(super) const LAS_BOUNDS_AT: u64 = 179;
+/// Byte offset of the first EVLR's offset (u64) and the EVLR count (u32).
+pub(super) const LAS_EVLR_AT: u64 = 235;
+pub(super) const LAS_SCALE: f64 = 0.001;
 
 /// LAS 1.4, point data record format 7 (x y z as scaled int32, RGB as u16) plus two extra
 /// bytes fields (float GRVI, float height_above_ground), in chunks. Coordinates are UTM in the
@@ -105,112 +167,180 @@ pub struct LasWriter {
     written: u64,
 }
 
+/// A VLR: user id, record id, description, data.
+pub(super) type Vlr<'a> = (&'a str, u16, &'a str, &'a [u8]);
+
+/// Where a map's coordinates go in LAS: the origin's UTM zone and the header offset (the
+/// origin rounded to a kilometre, its height to a metre).
+pub(super) fn las_frame(origin: &EnuFrame) -> (UtmZone, [f64; 3]) {
+    let zone = UtmZone::of(origin.lat_deg, origin.lon_deg);
+    let (oe, on) = zone.project(origin.lat_deg, origin.lon_deg);
+    (zone, [(oe / 1000.0).round() * 1000.0, (on / 1000.0).round() * 1000.0, origin.height_m.round()])
+}
+
+/// The map's own VLRs after any the format puts first: the CRS as OGC WKT (LAS 1.4 requires
+/// it for formats 6-10), the two extra-bytes fields, and the ENU origin (so `mesh` can bring
+/// UTM back to the frame of `map_path.csv`).
+pub(super) fn map_vlr_data(origin: &EnuFrame, zone: UtmZone) -> [Vec<u8>; 3] {
+    let mut wkt = zone.wkt().into_bytes();
+    wkt.push(0);
+    let mut extra = Vec::new();
+    for (name, desc) in [("GRVI", "(G-R)/(G+R) of the mean colour"), ("height_above_ground", "metres above the ground estimate")] {
+        let mut d = [0u8; 192];
+        d[2] = 9; // float
+        d[4..4 + name.len()].copy_from_slice(name.as_bytes());
+        d[160..160 + desc.len()].copy_from_slice(desc.as_bytes());
+        extra.extend_from_slice(&d);
+    }
+    [wkt, extra, enu_origin_text(origin).into_bytes()]
+}
+
+pub(super) fn map_vlrs(data: &[Vec<u8>; 3]) -> [Vlr<'_>; 3] {
+    [("LASF_Projection", 2112, "OGC WKT coordinate system", &data[0]), ("LASF_Spec", 4, "Extra bytes", &data[1]), (ORIGIN_VLR_USER, ORIGIN_VLR_RECORD, "ENU origin of the map", &data[2])]
+}
+
+/// The VLR naming the ENU origin (the PLY's origin comment, as ASCII).
+const ORIGIN_VLR_USER: &str = "sensorbox";
+const ORIGIN_VLR_RECORD: u16 = 1;
+
+fn enu_origin_text(o: &EnuFrame) -> String {
+    format!("enu_origin lat_deg {:.9} lon_deg {:.9} height_m {:.4}", o.lat_deg, o.lon_deg, o.height_m)
+}
+
+/// A LAS 1.4 header (375 bytes, `points` points, bounds at the offset until the writer puts
+/// the real ones in, no EVLR yet) followed by `vlrs`. `format` is the point data format byte
+/// as written (bit 7 set for LAZ).
+pub(super) fn las_header(format: u8, record_len: u16, points: u64, offset: [f64; 3], vlrs: &[Vlr]) -> Vec<u8> {
+    let vlr_bytes: usize = vlrs.iter().map(|v| 54 + v.3.len()).sum();
+    let header_size = 375u16;
+    let mut h = Vec::with_capacity(375 + vlr_bytes);
+    h.extend_from_slice(b"LASF");
+    h.extend_from_slice(&0u16.to_le_bytes()); // file source id
+    h.extend_from_slice(&16u16.to_le_bytes()); // global encoding: WKT
+    h.extend_from_slice(&[0u8; 16]); // project GUID
+    h.extend_from_slice(&[1, 4]);
+    h.extend_from_slice(&fixed::<32>("sensorbox"));
+    h.extend_from_slice(&fixed::<32>(&format!("sensorbox map {}", env!("CARGO_PKG_VERSION"))));
+    let (doy, year) = today();
+    h.extend_from_slice(&doy.to_le_bytes());
+    h.extend_from_slice(&year.to_le_bytes());
+    h.extend_from_slice(&header_size.to_le_bytes());
+    h.extend_from_slice(&((header_size as usize + vlr_bytes) as u32).to_le_bytes());
+    h.extend_from_slice(&(vlrs.len() as u32).to_le_bytes());
+    h.push(format);
+    h.extend_from_slice(&record_len.to_le_bytes());
+    h.extend_from_slice(&0u32.to_le_bytes()); // legacy count: 0 for formats 6-10
+    h.extend_from_slice(&[0u8; 20]);
+    for _ in 0..3 {
+        h.extend_from_slice(&LAS_SCALE.to_le_bytes());
+    }
+    for o in offset {
+        h.extend_from_slice(&o.to_le_bytes());
+    }
+    debug_assert_eq!(h.len() as u64, LAS_BOUNDS_AT);
+    // Bounds: the offset until the writer puts the real ones in (an empty file keeps them).
+    for o in offset {
+        h.extend_from_slice(&o.to_le_bytes());
+        h.extend_from_slice(&o.to_le_bytes());
+    }
+    h.extend_from_slice(&0u64.to_le_bytes()); // waveform
+    debug_assert_eq!(h.len() as u64, LAS_EVLR_AT);
+    h.extend_from_slice(&0u64.to_le_bytes()); // first EVLR
+    h.extend_from_slice(&0u32.to_le_bytes()); // EVLR count
+    h.extend_from_slice(&points.to_le_bytes());
+    let mut by_return = [0u64; 15];
+    by_return[0] = points;
+    for c in by_return {
+        h.extend_from_slice(&c.to_le_bytes());
+    }
+    debug_assert_eq!(h.len(), header_size as usize);
+    for (user, id, desc, data) in vlrs {
+        h.extend_from_slice(&0u16.to_le_bytes());
+        h.extend_from_slice(&fixed::<16>(user));
+        h.extend_from_slice(&id.to_le_bytes());
+        h.extend_from_slice(&(data.len() as u16).to_le_bytes());
+        h.extend_from_slice(&fixed::<32>(desc));
+        h.extend_from_slice(data);
+    }
+    h
+}
+
+/// The 44-byte point record of format 7 plus the two extra-bytes floats: `q` the scaled
+/// coordinates.
+pub(super) fn las_record(q: [i32; 3], p: &MapPoint) -> [u8; LAS_RECORD_LEN] {
+    let mut rec = [0u8; LAS_RECORD_LEN];
+    for k in 0..3 {
+        rec[4 * k..4 * k + 4].copy_from_slice(&q[k].to_le_bytes());
+    }
+    // intensity 0; return 1 of 1; no flags; class 0 (never classified); user 0; angle 0;
+    // point source 0; GPS time 0.
+    rec[14] = 0x11;
+    for k in 0..3 {
+        rec[30 + 2 * k..32 + 2 * k].copy_from_slice(&(p.rgb[k] as u16 * 257).to_le_bytes());
+    }
+    rec[36..40].copy_from_slice(&p.grvi.to_le_bytes());
+    rec[40..44].copy_from_slice(&p.height.to_le_bytes());
+    rec
+}
+
+pub(super) const LAS_RECORD_LEN: usize = 44;
+
+/// The scaled coordinates of UTM point `g`; `lo`/`hi` grow to the coordinates as stored
+/// (readers compare the header's bounds with those, not with the unrounded ones).
+pub(super) fn scaled(g: [f64; 3], offset: [f64; 3], lo: &mut [f64; 3], hi: &mut [f64; 3]) -> [i32; 3] {
+    let mut q = [0i32; 3];
+    for k in 0..3 {
+        q[k] = ((g[k] - offset[k]) / LAS_SCALE).round() as i32;
+        let v = q[k] as f64 * LAS_SCALE + offset[k];
+        lo[k] = lo[k].min(v);
+        hi[k] = hi[k].max(v);
+    }
+    q
+}
+
+/// Writes the real bounds (max, min per axis) into a LAS header at the start of `f`.
+pub(super) fn write_las_bounds(f: &mut std::fs::File, lo: [f64; 3], hi: [f64; 3]) -> std::io::Result<()> {
+    use std::io::{Seek, SeekFrom};
+    let mut b = Vec::with_capacity(48);
+    for k in 0..3 {
+        b.extend_from_slice(&hi[k].to_le_bytes());
+        b.extend_from_slice(&lo[k].to_le_bytes());
+    }
+    f.seek(SeekFrom::Start(LAS_BOUNDS_AT))?;
+    f.write_all(&b)?;
+    f.seek(SeekFrom::End(0))?;
+    Ok(())
+}
+
+/// ENU positions of a chunk projected to UTM over all cores.
+pub(super) fn project_chunk(points: &[MapPoint], origin: &EnuFrame, zone: UtmZone) -> Vec<[f64; 3]> {
+    use rayon::prelude::*;
+    points
+        .par_chunks(1 << 16)
+        .flat_map_iter(|chunk| {
+            let mut conv = super::utm::EnuToUtm::new(origin, zone);
+            chunk.iter().map(move |p| conv.convert(p.position.map(|v| v as f64))).collect::<Vec<_>>()
+        })
+        .collect()
+}
+
 impl LasWriter {
     pub fn create(path: &Path, points: u64, origin: &EnuFrame) -> Result<LasWriter, MapIoError> {
-        let zone = UtmZone::of(origin.lat_deg, origin.lon_deg);
-        let (oe, on) = zone.project(origin.lat_deg, origin.lon_deg);
-        let offset = [(oe / 1000.0).round() * 1000.0, (on / 1000.0).round() * 1000.0, origin.height_m.round()];
-        let wkt = {
-            let mut b = zone.wkt().into_bytes();
-            b.push(0);
-            b
-        };
-        let mut extra = Vec::new();
-        for (name, desc) in [("GRVI", "(G-R)/(G+R) of the mean colour"), ("height_above_ground", "metres above the ground estimate")] {
-            let mut d = [0u8; 192];
-            d[2] = 9; // float
-            d[4..4 + name.len()].copy_from_slice(name.as_bytes());
-            d[160..160 + desc.len()].copy_from_slice(desc.as_bytes());
-            extra.extend_from_slice(&d);
-        }
-        let vlrs: [(&str, u16, &str, &[u8]); 2] = [("LASF_Projection", 2112, "OGC WKT coordinate system", &wkt), ("LASF_Spec", 4, "Extra bytes", &extra)];
-        let vlr_bytes: usize = vlrs.iter().map(|v| 54 + v.3.len()).sum();
-        let header_size = 375u16;
-        let record_len = 36u16 + 8;
-        let mut h = Vec::with_capacity(375);
-        h.extend_from_slice(b"LASF");
-        h.extend_from_slice(&0u16.to_le_bytes()); // file source id
-        h.extend_from_slice(&16u16.to_le_bytes()); // global encoding: WKT
-        h.extend_from_slice(&[0u8; 16]); // project GUID
-        h.extend_from_slice(&[1, 4]);
-        h.extend_from_slice(&fixed::<32>("sensorbox"));
-        h.extend_from_slice(&fixed::<32>(&format!("sensorbox map {}", env!("CARGO_PKG_VERSION"))));
-        let (doy, year) = today();
-        h.extend_from_slice(&doy.to_le_bytes());
-        h.extend_from_slice(&year.to_le_bytes());
-        h.extend_from_slice(&header_size.to_le_bytes());
-        h.extend_from_slice(&((header_size as usize + vlr_bytes) as u32).to_le_bytes());
-        h.extend_from_slice(&(vlrs.len() as u32).to_le_bytes());
-        h.push(7);
-        h.extend_from_slice(&record_len.to_le_bytes());
-        h.extend_from_slice(&0u32.to_le_bytes()); // legacy count: 0 for formats 6-10
-        h.extend_from_slice(&[0u8; 20]);
-        for _ in 0..3 {
-            h.extend_from_slice(&LAS_SCALE.to_le_bytes());
-        }
-        for o in offset {
-            h.extend_from_slice(&o.to_le_bytes());
-        }
-        debug_assert_eq!(h.len() as u64, LAS_BOUNDS_AT);
-        // Bounds: the offset until finish() writes the real ones (an empty file keeps them).
-        for o in offset {
-            h.extend_from_slice(&o.to_le_bytes());
-            h.extend_from_slice(&o.to_le_bytes());
-        }
-        h.extend_from_slice(&0u64.to_le_bytes()); // waveform
-        h.extend_from_slice(&0u64.to_le_bytes()); // first EVLR
-        h.extend_from_slice(&0u32.to_le_bytes()); // EVLR count
-        h.extend_from_slice(&points.to_le_bytes());
-        let mut by_return = [0u64; 15];
-        by_return[0] = points;
-        for c in by_return {
-            h.extend_from_slice(&c.to_le_bytes());
-        }
-        debug_assert_eq!(h.len(), header_size as usize);
+        let (zone, offset) = las_frame(origin);
+        let data = map_vlr_data(origin, zone);
+        let h = las_header(7, LAS_RECORD_LEN as u16, points, offset, &map_vlrs(&data));
         let mut w = create(path)?;
-        let e = io(path);
-        w.write_all(&h).map_err(&e)?;
-        for (user, id, desc, data) in vlrs {
-            w.write_all(&0u16.to_le_bytes()).map_err(&e)?;
-            w.write_all(&fixed::<16>(user)).map_err(&e)?;
-            w.write_all(&id.to_le_bytes()).map_err(&e)?;
-            w.write_all(&(data.len() as u16).to_le_bytes()).map_err(&e)?;
-            w.write_all(&fixed::<32>(desc)).map_err(&e)?;
-            w.write_all(data).map_err(&e)?;
-        }
+        w.write_all(&h).map_err(io(path))?;
         Ok(LasWriter { w, path: path.into(), origin: *origin, zone, offset, lo: [f64::INFINITY; 3], hi: [f64::NEG_INFINITY; 3], expected: points, written: 0 })
     }
 
     /// Projects a chunk to UTM (over all cores) and writes it.
     pub fn push_chunk(&mut self, points: &[MapPoint]) -> Result<(), MapIoError> {
-        use rayon::prelude::*;
-        let (origin, zone) = (&self.origin, self.zone);
-        let geo: Vec<[f64; 3]> = points
-            .par_chunks(1 << 16)
-            .flat_map_iter(|chunk| {
-                let mut conv = super::utm::EnuToUtm::new(origin, zone);
-                chunk.iter().map(move |p| conv.convert(p.position.map(|v| v as f64))).collect::<Vec<_>>()
-            })
-            .collect();
+        let geo = project_chunk(points, &self.origin, self.zone);
         let e = io(&self.path);
-        let mut rec = [0u8; 44];
         for (p, g) in points.iter().zip(&geo) {
-            for k in 0..3 {
-                self.lo[k] = self.lo[k].min(g[k]);
-                self.hi[k] = self.hi[k].max(g[k]);
-                let q = ((g[k] - self.offset[k]) / LAS_SCALE).round() as i32;
-                rec[4 * k..4 * k + 4].copy_from_slice(&q.to_le_bytes());
-            }
-            // intensity 0; return 1 of 1; no flags; class 0 (never classified); user 0; angle 0;
-            // point source 0; GPS time 0.
-            rec[12..30].fill(0);
-            rec[14] = 0x11;
-            for k in 0..3 {
-                rec[30 + 2 * k..32 + 2 * k].copy_from_slice(&(p.rgb[k] as u16 * 257).to_le_bytes());
-            }
-            rec[36..40].copy_from_slice(&p.grvi.to_le_bytes());
-            rec[40..44].copy_from_slice(&p.height.to_le_bytes());
-            self.w.write_all(&rec).map_err(&e)?;
+            let q = scaled(*g, self.offset, &mut self.lo, &mut self.hi);
+            self.w.write_all(&las_record(q, p)).map_err(&e)?;
         }
         self.written += points.len() as u64;
         Ok(())
@@ -218,19 +348,10 @@ impl LasWriter {
 
     /// Writes the bounds into the header, flushes and syncs; the UTM zone used.
     pub fn finish(mut self) -> Result<UtmZone, MapIoError> {
-        use std::io::{Seek, SeekFrom};
         let e = io(&self.path);
         self.w.flush().map_err(&e)?;
         if self.written > 0 {
-            let mut b = Vec::with_capacity(48);
-            for k in 0..3 {
-                b.extend_from_slice(&self.hi[k].to_le_bytes());
-                b.extend_from_slice(&self.lo[k].to_le_bytes());
-            }
-            let f = self.w.get_mut();
-            f.seek(SeekFrom::Start(LAS_BOUNDS_AT)).map_err(&e)?;
-            f.write_all(&b).map_err(&e)?;
-            f.seek(SeekFrom::End(0)).map_err(&e)?;
+            write_las_bounds(self.w.get_mut(), self.lo, self.hi).map_err(&e)?;
         }
         let zone = self.zone;
         finish_points(self.w, &self.path, self.expected, self.written)?;

@@ -1,4 +1,4 @@
-//! `sensorbox mesh`: a map PLY -> Poisson-disk samples -> normals -> Ball Pivoting -> colour
+//! `sensorbox mesh`: a map (COPC, LAS/LAZ or PLY) -> Poisson-disk samples -> normals -> Ball Pivoting -> colour
 //! transfer (vertex colours from the dense map, and a baked texture atlas: each triangle
 //! gets a square of texels) -> OBJ + MTL + PNG, PLY mesh, and a Gazebo model folder
 //! (visual: the textured OBJ; collision: a vertex-clustered, decimated binary STL).
@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use serde::Serialize;
 use tracing::info;
 
-use super::io::{read_ply, MapIoError};
+use super::io::{read_map, MapIoError};
 use crate::formats::png::{encode_png, PngKind};
 use crate::formats::{ply, ImageRows};
 use super::kdtree::KdTree;
@@ -68,7 +68,7 @@ fn sensor_path(map: &Path) -> Vec<P> {
 
 /// Builds the mesh of a map.
 pub fn mesh_map(map: &Path, opts: &MeshOptions) -> Result<(Mesh, MeshReport), MappingError> {
-    let cloud = read_ply(map)?;
+    let cloud = read_map(map)?;
     if cloud.positions.len() < 3 {
         return Err(MappingError::Io(MapIoError::Ply { path: map.into(), reason: format!("{} points: too few to mesh", cloud.positions.len()) }));
     }

@@ -4,6 +4,7 @@
 
 pub mod build;
 pub mod cloud;
+pub mod copc;
 pub mod deproject;
 pub mod io;
 pub mod kdtree;

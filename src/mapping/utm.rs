@@ -128,6 +128,55 @@ impl EnuToUtm {
     }
 }
 
+/// UTM (easting, northing, ellipsoidal height) in the zone of `origin` back to ENU about it:
+/// `mesh` reading a LAS/COPC map. Solved by fixed-point steps with the inverse Jacobian at
+/// the origin through [`EnuToUtm::convert`] (the map is within 1/R of affine, so each step
+/// gains about five digits); stops below 1 nm.
+pub fn utm_to_enu(points: &[[f64; 3]], origin: &crate::geodesy::EnuFrame) -> Vec<[f64; 3]> {
+    use rayon::prelude::*;
+    let zone = UtmZone::of(origin.lat_deg, origin.lon_deg);
+    let conv = EnuToUtm::new(origin, zone);
+    let o = conv.exact([0.0; 3]);
+    let mut j = [[0.0; 3]; 3];
+    for a in 0..3 {
+        let (mut p, mut m) = ([0.0; 3], [0.0; 3]);
+        p[a] = 1.0;
+        m[a] = -1.0;
+        let (fp, fm) = (conv.exact(p), conv.exact(m));
+        for r in 0..3 {
+            j[r][a] = (fp[r] - fm[r]) / 2.0;
+        }
+    }
+    let inv = invert3(&j);
+    let mul = |d: [f64; 3]| [0, 1, 2].map(|r| inv[r][0] * d[0] + inv[r][1] * d[1] + inv[r][2] * d[2]);
+    points
+        .par_chunks(1 << 16)
+        .flat_map_iter(|chunk| {
+            let mut conv = EnuToUtm::new(origin, zone);
+            chunk.iter().map(move |t| {
+                let mut p = mul([0, 1, 2].map(|k| t[k] - o[k]));
+                for _ in 0..6 {
+                    let f = conv.convert(p);
+                    let d = mul([0, 1, 2].map(|k| t[k] - f[k]));
+                    for k in 0..3 {
+                        p[k] += d[k];
+                    }
+                    if d.iter().all(|v| v.abs() < 1e-9) {
+                        break;
+                    }
+                }
+                p
+            }).collect::<Vec<_>>()
+        })
+        .collect()
+}
+
+fn invert3(m: &[[f64; 3]; 3]) -> [[f64; 3]; 3] {
+    let c = |r: usize, k: usize| m[(r + 1) % 3][(k + 1) % 3] * m[(r + 2) % 3][(k + 2) % 3] - m[(r + 1) % 3][(k + 2) % 3] * m[(r + 2) % 3][(k + 1) % 3];
+    let det = m[0][0] * c(0, 0) + m[0][1] * c(0, 1) + m[0][2] * c(0, 2);
+    [0, 1, 2].map(|r| [0, 1, 2].map(|k| c(k, r) / det))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -171,5 +220,19 @@ mod tests {
             }
         }
         assert!(worst < 1e-5, "worst {worst} m");
+    }
+
+    #[test]
+    fn utm_goes_back_to_the_same_enu() {
+        let origin = crate::geodesy::EnuFrame::new(40.4545, 17.9085, 80.0);
+        let zone = UtmZone::of(origin.lat_deg, origin.lon_deg);
+        let conv = EnuToUtm::new(&origin, zone);
+        let enu: Vec<[f64; 3]> = [[0.0, 0.0, 0.0], [30.0, -12.5, 1.5], [-900.0, 2500.0, -40.0], [7000.0, 7000.0, 100.0]].to_vec();
+        let utm: Vec<[f64; 3]> = enu.iter().map(|p| conv.exact(*p)).collect();
+        for (a, b) in enu.iter().zip(utm_to_enu(&utm, &origin)) {
+            for k in 0..3 {
+                assert!((a[k] - b[k]).abs() < 1e-5, "{a:?} -> {b:?}");
+            }
+        }
     }
 }
