@@ -10,7 +10,9 @@ writing its map into its own folder under DIR, and records the wall time, the pe
 bytes of every `map.*` point file (map.copc.laz, map.las, map.ply, map.pcd). Prints medians and
 the ratios to the baseline (issue 18, item 7: map files <= 0.3 of the baseline's bytes).
 """
-import argparse, os, re, shutil, statistics, subprocess, sys
+import os, re, shutil, statistics, subprocess, sys
+
+from map_speed import baseline_candidate_parser
 
 POINT_FILES = ("map.copc.laz", "map.las", "map.ply", "map.pcd")
 
@@ -30,13 +32,7 @@ def run(binary, session, out, poses, extra):
 
 
 def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("baseline")
-    ap.add_argument("candidate")
-    ap.add_argument("session")
-    ap.add_argument("--reps", type=int, default=3)
-    ap.add_argument("--poses", default="eif")
-    ap.add_argument("--work", default="/tmp/map_files")
+    ap = baseline_candidate_parser("/tmp/map_files")
     ap.add_argument("--candidate-args", default="")
     args = ap.parse_args()
     os.makedirs(args.work, exist_ok=True)

@@ -13,13 +13,12 @@ voxels within 0.5 %, centroids within 1 mm"). Needs numpy.
 """
 import argparse, os, shutil, statistics, subprocess, sys, time
 
-import numpy as np
-
 PLY_TYPES = {"float": "<f4", "float32": "<f4", "double": "<f8", "uchar": "u1", "uint8": "u1", "char": "i1",
              "ushort": "<u2", "short": "<i2", "uint": "<u4", "int": "<i4"}
 
 
 def read_ply_xyz(path):
+    import numpy as np  # here, so that examples/map_files.py can share the arguments without it
     with open(path, "rb") as f:
         header = []
         while True:
@@ -58,6 +57,7 @@ def run(binary, session, out, poses):
 
 
 def compare(a_path, b_path, voxel=0.01):
+    import numpy as np
     a, b = read_ply_xyz(a_path), read_ply_xyz(b_path)
     ka = {tuple(k): i for i, k in enumerate(np.floor(a / voxel).astype(np.int64))}
     kb = np.floor(b / voxel).astype(np.int64)
@@ -67,15 +67,20 @@ def compare(a_path, b_path, voxel=0.01):
     return len(a), len(b), len(ib), float(np.percentile(d, 99)) if len(d) else 0.0, float(d.max()) if len(d) else 0.0
 
 
-def main():
+def baseline_candidate_parser(work):
+    """The arguments of a baseline-against-candidate run of `sensorbox map` (also map_files.py)."""
     ap = argparse.ArgumentParser()
     ap.add_argument("baseline")
     ap.add_argument("candidate")
     ap.add_argument("session")
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--poses", default="eif")
-    ap.add_argument("--work", default="/tmp/map_speed")
-    args = ap.parse_args()
+    ap.add_argument("--work", default=work)
+    return ap
+
+
+def main():
+    args = baseline_candidate_parser("/tmp/map_speed").parse_args()
     os.makedirs(args.work, exist_ok=True)
     times = {"baseline": [], "candidate": []}
     for rep in range(args.reps):

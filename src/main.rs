@@ -254,7 +254,7 @@ struct MapArgs {
     /// position with IMU orientation) or ground-truth (the simulator's truth).
     #[arg(long, default_value = "eif")]
     poses: sensorbox::reader::poses::PoseSource,
-    /// Also write map.las (plain LAS 1.4, the points of map.copc.laz uncompressed, ~6x its size).
+    /// Also write map.las (plain LAS 1.4, the points of map.copc.laz uncompressed, ~4x its size).
     #[arg(long)]
     las: bool,
     /// Also write map.ply (ENU about the origin, binary).

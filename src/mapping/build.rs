@@ -90,11 +90,11 @@ pub struct MapFiles {
     pub pcd: bool,
 }
 
-/// Bytes each map voxel takes on disk while the files are written: COPC at most 12 (about
-/// 7 measured, BENCHMARKS.md) plus its sort runs (32, removed at the end; none below 4 M
-/// points), LAS 44, PLY 23, PCD 16 when asked for.
+/// Bytes each map voxel takes on disk while the files are written: COPC 16 (11.9 measured,
+/// BENCHMARKS.md) plus its sort runs (32, removed at the end; none below 4 M points), LAS 44,
+/// PLY 23, PCD 16 when asked for.
 fn output_bytes_per_voxel(files: MapFiles) -> u64 {
-    12 + 32 + if files.las { 44 } else { 0 } + if files.ply { 23 } else { 0 } + if files.pcd { 16 } else { 0 }
+    16 + 32 + if files.las { 44 } else { 0 } + if files.ply { 23 } else { 0 } + if files.pcd { 16 } else { 0 }
 }
 
 /// Checks that the voxels projected for the whole session fit on the disk of `dir`: the runs
@@ -498,10 +498,10 @@ mod tests {
 
     #[test]
     fn the_disk_check_projects_the_voxels_to_the_whole_session() {
-        // 1 M voxel records from a tenth of the frames: 10 M projected, 22 + 44 bytes each
+        // 1 M voxel records from a tenth of the frames: 10 M projected, 22 + 48 bytes each
         // (COPC and its sort runs), 44 more with map.las, 16 with map.pcd.
         let copc = MapFiles::default();
-        let per = (RUN_RECORD_BYTES as u64 + 44) as f64;
+        let per = (RUN_RECORD_BYTES as u64 + 48) as f64;
         assert_eq!(disk_shortfall(1 << 40, 1_000_000, 0, 100, 1000, copc), None);
         let (projected, need) = disk_shortfall(100_000_000, 1_000_000, 0, 100, 1000, copc).unwrap();
         assert_eq!(projected, 1e7);
@@ -510,8 +510,8 @@ mod tests {
         let (_, need2) = disk_shortfall(100_000_000, 1_000_000, 22_000_000, 100, 1000, copc).unwrap();
         assert!((need - need2 - 22e6).abs() < 1.0);
         let pcd = MapFiles { pcd: true, ..copc };
-        assert!(disk_shortfall(670_000_000, 1_000_000, 0, 100, 1000, pcd).is_some(), "map.pcd adds 16 bytes a voxel");
-        assert_eq!(disk_shortfall(670_000_000, 1_000_000, 0, 100, 1000, copc), None);
+        assert!(disk_shortfall(710_000_000, 1_000_000, 0, 100, 1000, pcd).is_some(), "map.pcd adds 16 bytes a voxel");
+        assert_eq!(disk_shortfall(710_000_000, 1_000_000, 0, 100, 1000, copc), None);
     }
 
     #[test]

@@ -1,6 +1,6 @@
 //! `map.copc.laz`: COPC 1.0 (LAS 1.4, point format 7 plus the map's two extra-bytes floats,
 //! LAZ-compressed, one LAZ chunk per octree node, the octree's hierarchy as an EVLR), the
-//! same fields and CRS as `map.las` in about a sixth of its bytes.
+//! same fields and CRS as `map.las` in about 0.27 of its bytes (BENCHMARKS.md).
 //!
 //! Not `copc-rs`'s writer: it keeps every octree node that has not reached its maximum size
 //! in memory until the file closes (on a surface map nearly every node, so nearly the whole
@@ -159,14 +159,8 @@ impl Sorter {
                     Err(e) => Err(io::io(&self.runs[i])(e)),
                 }
             };
-            let mut heap = BinaryHeap::new();
-            let mut head = vec![None; readers.len()];
-            for i in 0..readers.len() {
-                if let Some(r) = next(i, &mut readers)? {
-                    heap.push(std::cmp::Reverse((r.key, i)));
-                    head[i] = Some(r);
-                }
-            }
+            let mut head: Vec<Option<Rec>> = (0..readers.len()).map(|i| next(i, &mut readers)).collect::<Result<_, _>>()?;
+            let mut heap: BinaryHeap<_> = head.iter().enumerate().filter_map(|(i, r)| r.map(|r| std::cmp::Reverse((r.key, i)))).collect();
             while let Some(std::cmp::Reverse((_, i))) = heap.pop() {
                 f(head[i].take().expect("a head for every heap entry"))?;
                 if let Some(r) = next(i, &mut readers)? {
