@@ -137,7 +137,7 @@ impl Sorter {
         Ok(())
     }
 
-    /// Calls `f` with every record in key order, then removes the runs.
+    /// Calls `f` with every record in key order; the runs go when the sorter does.
     fn drain(mut self, mut f: impl FnMut(Rec) -> Result<(), MapIoError>) -> Result<(), MapIoError> {
         if self.runs.is_empty() {
             self.buf.sort_unstable_by_key(|r| r.key);
@@ -170,10 +170,16 @@ impl Sorter {
             }
             Ok(())
         })();
-        for p in &self.runs {
+        result
+    }
+}
+
+/// A map that fails before its file is written leaves no run behind.
+impl Drop for Sorter {
+    fn drop(&mut self) {
+        for p in self.runs.drain(..) {
             let _ = std::fs::remove_file(p);
         }
-        result
     }
 }
 
