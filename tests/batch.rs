@@ -205,6 +205,9 @@ fn local_batch_matches_the_commands_by_hand_and_a_rerun_retries_only_the_failed_
     assert_eq!(rows.len(), 5);
     for r in &rows[..3] {
         assert!(r["ape_rmse_m"].as_f64().unwrap() < 0.5 && r["voxels"].as_u64().unwrap() > 1000 && r["failures"].as_array().unwrap().is_empty(), "{r}");
+        // Present and within the causal path's bound; not "better than the causal one": on these
+        // 3 s sessions the smoother is not (0.027 against 0.022 m on one; issue 16, open).
+        assert!(r["smoothed_ape_rmse_m"].as_f64().unwrap() < 0.5, "{r}");
     }
     assert!(rows[3]["failures"][0].as_str().unwrap().starts_with("fuse: "), "{}", rows[3]);
     assert!(std::fs::read_to_string(dir.join("summary.md")).unwrap().contains("| d-bad |"));

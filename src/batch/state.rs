@@ -209,6 +209,9 @@ pub struct SessionSummary {
     pub duration_s: Option<f64>,
     /// EIF position error against ground truth (simulated sessions), RMSE, metres.
     pub ape_rmse_m: Option<f64>,
+    /// The RTS-smoothed path's APE RMSE (what `map` and `export` use by default), metres; none
+    /// for a session fused before the smoother.
+    pub smoothed_ape_rmse_m: Option<f64>,
     /// EIF sigma_U (paper Table 1), metres.
     pub sigma_u_m: Option<f64>,
     /// Share of the time with RTK fixed.
@@ -229,6 +232,7 @@ pub fn summary(plan: &Plan, status: &StatusReport) -> Vec<SessionSummary> {
             bytes: s.bytes,
             duration_s: None,
             ape_rmse_m: None,
+            smoothed_ape_rmse_m: None,
             sigma_u_m: None,
             rtk_fixed_share: None,
             voxels: None,
@@ -251,6 +255,7 @@ pub fn summary(plan: &Plan, status: &StatusReport) -> Vec<SessionSummary> {
                     if let Ok(r) = serde_json::from_slice::<serde_json::Value>(&std::fs::read(dir.join("report.json")).unwrap_or_default()) {
                         row.duration_s = r["duration_s"].as_f64();
                         row.ape_rmse_m = r["sources"]["eif"]["ape_rmse"].as_f64();
+                        row.smoothed_ape_rmse_m = r["sources"]["smoothed"]["ape_rmse"].as_f64();
                         row.sigma_u_m = r["sources"]["eif"]["sigma_U"].as_f64();
                         let rtk = r["rtk_time_s"].as_object();
                         let total: f64 = rtk.iter().flat_map(|m| m.values()).filter_map(|v| v.as_f64()).sum();
@@ -280,15 +285,16 @@ fn tree_bytes(p: &Path) -> u64 {
 
 pub fn summary_markdown(rows: &[SessionSummary]) -> String {
     let f = |x: Option<f64>, scale: f64, prec: usize| x.map(|v| format!("{:.prec$}", v * scale)).unwrap_or_else(|| "-".into());
-    let mut s = String::from("| session | GB | duration [s] | APE RMSE [m] | sigma_U [m] | RTK fixed [%] | voxels | output GB | failures |\n|---|---:|---:|---:|---:|---:|---:|---:|---|\n");
+    let mut s = String::from("| session | GB | duration [s] | APE RMSE [m] | smoothed APE RMSE [m] | sigma_U [m] | RTK fixed [%] | voxels | output GB | failures |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---|\n");
     for r in rows {
         let _ = writeln!(
             s,
-            "| {} | {:.2} | {} | {} | {} | {} | {} | {:.2} | {} |",
+            "| {} | {:.2} | {} | {} | {} | {} | {} | {} | {:.2} | {} |",
             r.session,
             r.bytes as f64 / 1e9,
             f(r.duration_s, 1.0, 1),
             f(r.ape_rmse_m, 1.0, 3),
+            f(r.smoothed_ape_rmse_m, 1.0, 3),
             f(r.sigma_u_m, 1.0, 3),
             f(r.rtk_fixed_share, 100.0, 0),
             r.voxels.map(|v| v.to_string()).unwrap_or_else(|| "-".into()),
