@@ -102,7 +102,7 @@ pub fn mesh_map(map: &Path, opts: &MeshOptions) -> Result<(Mesh, MeshReport), Ma
         return Err(MappingError::Mesh(format!("tile size {tile_m} m: must be positive")));
     }
     let mut report = MeshReport { map_points: cloud.positions.len(), tile_m, ..Default::default() };
-    let tiling = Tiling::new(&cloud.positions, tile_m);
+    let tiling = Tiling::new(&cloud.positions, tile_m).map_err(|e| MappingError::Mesh(format!("{}: {e}", map.display())))?;
     let dense = Buckets::new(&tiling, &cloud.positions);
     report.tiles = (0..tiling.len()).filter(|&t| !dense.of(t).is_empty()).count();
     // A map's points are a voxel apart (1 cm by default): a 5 cm band finds every neighbour.

@@ -38,8 +38,24 @@ pub struct Tiling {
     ny: usize,
 }
 
+/// Most tiles a mesh is cut into: beyond it the tile size is a mistake for the map's extent
+/// (and the per-tile tables alone would not fit in memory).
+pub const MAX_TILES: f64 = 1e6;
+
 impl Tiling {
-    pub fn new(points: &[P], size: f32) -> Tiling {
+    /// Tiles of `size` over `points`' x-y extent; an error naming both when there would be
+    /// more than [`MAX_TILES`].
+    pub fn new(points: &[P], size: f32) -> Result<Tiling, String> {
+        let (lo, hi) = Self::extent(points);
+        let count = |a: usize| ((hi[a] - lo[a]) as f64 / size as f64).floor() + 1.0;
+        let tiles = count(0) * count(1);
+        if tiles.is_nan() || tiles > MAX_TILES {
+            return Err(format!("tile size {size} m cuts the map's {:.1} m x {:.1} m into {tiles:.0} tiles (at most {MAX_TILES:.0}): use a larger --tile-size", hi[0] - lo[0], hi[1] - lo[1]));
+        }
+        Ok(Tiling { x0: lo[0], y0: lo[1], size, nx: count(0) as usize, ny: count(1) as usize })
+    }
+
+    fn extent(points: &[P]) -> ([f32; 2], [f32; 2]) {
         let (mut lo, mut hi) = ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
         for p in points {
             for a in 0..2 {
@@ -50,8 +66,7 @@ impl Tiling {
         if points.is_empty() {
             (lo, hi) = ([0.0; 2], [0.0; 2]);
         }
-        let n = |a: usize| (((hi[a] - lo[a]) / size).floor() as usize + 1).max(1);
-        Tiling { x0: lo[0], y0: lo[1], size, nx: n(0), ny: n(1) }
+        (lo, hi)
     }
 
     pub fn len(&self) -> usize {
@@ -338,7 +353,8 @@ mod tests {
     #[test]
     fn buckets_hold_every_point_once_in_its_tile() {
         let pts = sheet(50, 0.01);
-        let tiling = Tiling::new(&pts, 0.12);
+        let tiling = Tiling::new(&pts, 0.12).unwrap();
+        assert!(Tiling::new(&pts, 1e-5).unwrap_err().contains("use a larger --tile-size"));
         assert!(tiling.len() >= 16, "{} tiles", tiling.len());
         let b = Buckets::new(&tiling, &pts);
         let mut seen = vec![0u8; pts.len()];
@@ -356,7 +372,7 @@ mod tests {
         // 1.2 m x 1.2 m at 1 cm, cut into 0.3 m tiles: 16 tiles, many seams.
         let pts = sheet(120, 0.01);
         let up = |p: &P| [p[0], p[1], p[2] + 1.0];
-        let tiling = Tiling::new(&pts, 0.3);
+        let tiling = Tiling::new(&pts, 0.3).unwrap();
         let buckets = Buckets::new(&tiling, &pts);
         let spacing = tiled_mean_spacing(&tiling, &buckets, &pts, 0.05);
         assert!(spacing > 0.005 && spacing < 0.012, "spacing {spacing}");
