@@ -113,13 +113,11 @@ pub fn mesh_map(map: &Path, opts: &MeshOptions) -> Result<(Mesh, MeshReport), Ma
         return Err(MappingError::Mesh(format!("sample radius {radius} m: must be positive")));
     }
     report.sample_radius_m = radius;
-    let (keep, vertex_starts) = tiled_poisson_disk(&tiling, &dense, &cloud.positions, radius);
+    let (keep, samples) = tiled_poisson_disk(&tiling, &dense, &cloud.positions, radius);
     let vertices: Vec<P> = keep.iter().map(|&i| cloud.positions[i as usize]).collect();
     report.samples = vertices.len();
     info!(map_points = report.map_points, spacing_m = spacing, samples = vertices.len(), tiles = report.tiles, "Poisson-disk samples");
-    let samples = Buckets::new(&tiling, &vertices);
     let s_spacing = tiled_mean_spacing(&tiling, &samples, &vertices, 4.0 * radius);
-    drop(samples);
     let radii: Vec<f32> = if opts.radii.is_empty() { vec![1.5 * s_spacing, 3.0 * s_spacing, 6.0 * s_spacing] } else { opts.radii.iter().map(|&r| r as f32).collect() };
     if radii.iter().any(|r| !(r.is_finite() && *r > 0.0)) {
         return Err(MappingError::Mesh(format!("ball radii {radii:?}: must be positive")));
@@ -139,7 +137,7 @@ pub fn mesh_map(map: &Path, opts: &MeshOptions) -> Result<(Mesh, MeshReport), Ma
         }
     };
     let bar = progress_bar(tiling.len() as u64);
-    let surface = tiled_surface(&tiling, &vertices, vertex_starts, &radii, s_spacing, towards, || bar.inc(1));
+    let surface = tiled_surface(&tiling, &vertices, &samples, &radii, s_spacing, towards, || bar.inc(1));
     bar.finish_and_clear();
     let (nrm, triangles) = (surface.normals, surface.triangles);
     report.triangles = triangles.len();
@@ -156,7 +154,7 @@ pub fn mesh_map(map: &Path, opts: &MeshOptions) -> Result<(Mesh, MeshReport), Ma
     // Colour transfer: each vertex takes the mean colour of the dense map's points around it
     // (its 6 nearest), so the sparser mesh keeps the map's colours.
     let colours = match &cloud.rgb {
-        Some(rgb) => tiled_colours(&tiling, &dense, &cloud.positions, rgb, &vertices, radius),
+        Some(rgb) => tiled_colours(&tiling, &dense, &cloud.positions, rgb, &vertices, &samples, radius),
         None => vec![[180, 180, 180]; vertices.len()],
     };
     Ok((Mesh { vertices, normals: nrm, colours, triangles }, report))

@@ -205,8 +205,8 @@ pub fn tiled_mean_spacing(tiling: &Tiling, buckets: &Buckets, points: &[P], marg
 }
 
 /// Poisson-disk samples of every tile, tile after tile: (sample indices into `points`, the
-/// samples' tile starts).
-pub fn tiled_poisson_disk(tiling: &Tiling, buckets: &Buckets, points: &[P], radius: f32) -> (Vec<u32>, Vec<usize>) {
+/// samples grouped by tile, as positions in that list).
+pub fn tiled_poisson_disk(tiling: &Tiling, buckets: &Buckets, points: &[P], radius: f32) -> (Vec<u32>, Buckets) {
     let per_tile: Vec<Vec<u32>> = (0..tiling.len()).into_par_iter().map(|t| poisson_disk_subset(points, buckets.of(t), radius, t as u64)).collect();
     let mut starts = vec![0usize];
     let mut kept = Vec::with_capacity(per_tile.iter().map(Vec::len).sum());
@@ -214,7 +214,7 @@ pub fn tiled_poisson_disk(tiling: &Tiling, buckets: &Buckets, points: &[P], radi
         kept.extend(v);
         starts.push(kept.len());
     }
-    (kept, starts)
+    (kept, Buckets::contiguous(starts))
 }
 
 /// What meshing the tiles gives: a normal per vertex, and the triangles (vertex indices).
@@ -226,9 +226,9 @@ pub struct TiledSurface {
 }
 
 /// Normals (k = 10, oriented towards `towards(p)`) and Ball Pivoting over `radii`, tile by
-/// tile. `vertices` lie tile after tile as `vertex_starts` says (as [`tiled_poisson_disk`]
-/// leaves them); `progress` is called once per finished tile.
-pub fn tiled_surface<F, G>(tiling: &Tiling, vertices: &[P], vertex_starts: Vec<usize>, radii: &[f32], spacing: f32, towards: F, progress: G) -> TiledSurface
+/// tile. `vertices` lie tile after tile as `buckets` says (as [`tiled_poisson_disk`] leaves
+/// them); `progress` is called once per finished tile.
+pub fn tiled_surface<F, G>(tiling: &Tiling, vertices: &[P], buckets: &Buckets, radii: &[f32], spacing: f32, towards: F, progress: G) -> TiledSurface
 where
     F: Fn(&P) -> P + Sync,
     G: Fn() + Sync,
@@ -238,7 +238,6 @@ where
     // vertex; a pivot looks 2r around an edge; 10 neighbours reach about 3 spacings.
     let active_band = 2.0 * r_max;
     let margin = 4.0 * r_max + 3.0 * spacing;
-    let buckets = Buckets::contiguous(vertex_starts);
     let tiles: Vec<(Vec<P>, Vec<[u32; 3]>)> = (0..tiling.len())
         .into_par_iter()
         .map(|t| {
@@ -294,8 +293,7 @@ where
 
 /// Each vertex's colour: the mean of its 6 nearest dense points' (the map's), searched in its
 /// tile's points and a band of `margin`.
-pub fn tiled_colours(tiling: &Tiling, dense: &Buckets, points: &[P], rgb: &[[u8; 3]], vertices: &[P], margin: f32) -> Vec<[u8; 3]> {
-    let by_tile = Buckets::new(tiling, vertices);
+pub fn tiled_colours(tiling: &Tiling, dense: &Buckets, points: &[P], rgb: &[[u8; 3]], vertices: &[P], by_tile: &Buckets, margin: f32) -> Vec<[u8; 3]> {
     let per_tile: Vec<Vec<(u32, [u8; 3])>> = (0..tiling.len())
         .into_par_iter()
         .map(|t| {
@@ -376,11 +374,11 @@ mod tests {
         let buckets = Buckets::new(&tiling, &pts);
         let spacing = tiled_mean_spacing(&tiling, &buckets, &pts, 0.05);
         assert!(spacing > 0.005 && spacing < 0.012, "spacing {spacing}");
-        let (keep, starts) = tiled_poisson_disk(&tiling, &buckets, &pts, 0.015);
+        let (keep, samples) = tiled_poisson_disk(&tiling, &buckets, &pts, 0.015);
         let verts: Vec<P> = keep.iter().map(|&i| pts[i as usize]).collect();
         let s_spacing = 0.017;
         let radii = [1.5 * s_spacing, 3.0 * s_spacing];
-        let tiled = tiled_surface(&tiling, &verts, starts, &radii, s_spacing, up, || {});
+        let tiled = tiled_surface(&tiling, &verts, &samples, &radii, s_spacing, up, || {});
         assert_eq!(tiled.normals.len(), verts.len());
         assert!(tiled.normals.iter().all(|n| n[2] > 0.9));
         // Against one whole-sheet Ball Pivoting of the same samples.
