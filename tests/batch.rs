@@ -32,24 +32,21 @@ fn one_camera_config(dir: &Path) -> PathBuf {
 
 /// Three recorded sessions, made once per test binary; each test copies them.
 fn recorded() -> &'static [PathBuf] {
-    static SESSIONS: OnceLock<(tempfile::TempDir, Vec<PathBuf>)> = OnceLock::new();
-    &SESSIONS
-        .get_or_init(|| {
-            let dir = tempfile::tempdir().unwrap();
-            let cfg = one_camera_config(dir.path());
+    static SESSIONS: OnceLock<Vec<PathBuf>> = OnceLock::new();
+    SESSIONS.get_or_init(|| {
+            let dir = common::scratch(env!("CARGO_TARGET_TMPDIR"), "batch-sessions");
+            let cfg = one_camera_config(&dir);
             let handles: Vec<_> = (1..=3u64)
                 .map(|seed| {
-                    let (out, cfg) = (dir.path().join(format!("rec{seed}")), cfg.clone());
+                    let (out, cfg) = (dir.join(format!("rec{seed}")), cfg.clone());
                     std::thread::spawn(move || {
                         let o = run_ok(bin().args(["sim", "--profile", "small", "--duration", "3", "--seed", &seed.to_string(), "--name", "row"]).arg("--config").arg(&cfg).arg("--out").arg(&out));
                         common::session_path(&o)
                     })
                 })
                 .collect();
-            let sessions = handles.into_iter().map(|h| h.join().unwrap()).collect();
-            (dir, sessions)
+            handles.into_iter().map(|h| h.join().unwrap()).collect()
         })
-        .1
 }
 
 fn copy_dir(from: &Path, to: &Path) {

@@ -21,17 +21,8 @@ fn simulate(root: &Path) -> PathBuf {
     session_path(&out)
 }
 
-/// `plyfile` is part of the test environment (`tests/run-all.sh` installs it into
-/// target/test-venv): with SENSORBOX_REQUIRE_TEST_DATA its absence fails the test, elsewhere the check is skipped and logged.
 fn python_with_plyfile() -> Option<PathBuf> {
-    let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join("target/test-venv/bin/python3");
-    for py in [venv, PathBuf::from("python3")] {
-        if Command::new(&py).args(["-c", "import plyfile"]).output().is_ok_and(|o| o.status.success()) {
-            return Some(py);
-        }
-    }
-    sensorbox_test_support::skip("python3 with plyfile is missing (tests/run-all.sh installs it): the independent PLY check did not run");
-    None
+    common::python_with("plyfile")
 }
 
 fn files_in(dir: &Path) -> Vec<PathBuf> {

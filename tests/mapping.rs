@@ -22,7 +22,6 @@ mod common;
 const BIN: &str = env!("CARGO_BIN_EXE_sensorbox");
 
 struct Session {
-    _tmp: tempfile::TempDir,
     dir: PathBuf,
     seed: u64,
 }
@@ -33,12 +32,12 @@ struct Session {
 fn session() -> &'static Session {
     static S: OnceLock<Session> = OnceLock::new();
     S.get_or_init(|| {
-        let tmp = tempfile::tempdir().unwrap();
+        let tmp = common::scratch(env!("CARGO_TARGET_TMPDIR"), "mapping-session");
         let mut config = BoxConfig::simulated();
         config.sim.profile = SimProfile::Small;
         config.sim.seed = 11;
-        let out = run(&SimOptions { out_root: tmp.path().into(), name: "map".into(), duration: Some(14.0), config }).unwrap();
-        Session { dir: out.session_dir.clone(), seed: 11, _tmp: tmp }
+        let out = run(&SimOptions { out_root: tmp, name: "map".into(), duration: Some(14.0), config }).unwrap();
+        Session { dir: out.session_dir.clone(), seed: 11 }
     })
 }
 
@@ -47,19 +46,7 @@ fn sensorbox(args: &[&str]) -> std::process::Output {
 }
 
 fn python() -> Option<PathBuf> {
-    python_with("plyfile, laspy, numpy")
-}
-
-/// The test venv's python3 if it imports `modules`; else a logged skip.
-fn python_with(modules: &str) -> Option<PathBuf> {
-    let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join("target/test-venv/bin/python3");
-    let ok = venv.is_file() && Command::new(&venv).args(["-c", &format!("import {modules}")]).status().is_ok_and(|s| s.success());
-    if ok {
-        Some(venv)
-    } else {
-        sensorbox_test_support::skip(&format!("no target/test-venv with {modules} (tests/run-all.sh installs it): the independent-reader checks did not run"));
-        None
-    }
+    common::python_with("plyfile, laspy, numpy")
 }
 
 /// Distances from the map's points to the true surfaces: (mean, 95th percentile, count).
@@ -238,7 +225,7 @@ fn the_copc_map_holds_the_las_map_and_independent_readers_agree() {
         assert!((a.0 - b.0).abs() < 2e-3 && (a.1 - b.1).abs() < 2e-3 && (a.2 - b.2).abs() < 1e-3, "axis {k}: {a:?} vs {b:?}");
     }
 
-    if let Some(py) = python_with("laspy, lazrs, numpy") {
+    if let Some(py) = common::python_with("laspy, lazrs, numpy") {
         let script = r#"
 import sys, json, numpy as np, laspy
 d = sys.argv[1]

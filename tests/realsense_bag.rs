@@ -19,16 +19,8 @@ use common::{camera_info, Collect};
 
 const BAG: &str = "real/realsense/librealsense/single_depth_color_640x480.bag";
 
-/// The test venv's python3 (tests/run-all.sh), else python3 on PATH, with `rosbags`.
 fn python_with_rosbags() -> Option<PathBuf> {
-    let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join("target/test-venv/bin/python3");
-    let python = if venv.is_file() { venv } else { PathBuf::from("python3") };
-    let ok = std::process::Command::new(&python).args(["-c", "import rosbags.rosbag1"]).output().is_ok_and(|o| o.status.success());
-    if !ok {
-        sensorbox_test_support::skip("python3 with the `rosbags` package is missing (tests/run-all.sh installs it in target/test-venv)");
-        return None;
-    }
-    Some(python)
+    common::python_with("rosbags.rosbag1")
 }
 
 /// rosbags' reading of `bag`: bag.json and the image files, in a temporary folder.

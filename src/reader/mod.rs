@@ -28,9 +28,17 @@ pub(crate) mod test_session {
     pub const DROP_PROBABILITY: f64 = 0.05;
 
     pub fn dir() -> PathBuf {
-        static DIR: OnceLock<(tempfile::TempDir, PathBuf)> = OnceLock::new();
+        static DIR: OnceLock<PathBuf> = OnceLock::new();
         DIR.get_or_init(|| {
-            let tmp = tempfile::tempdir().unwrap();
+            // Not a `TempDir` in the static: statics are never dropped, so every run left its
+            // session in /tmp. One folder per test binary (named by its path), replaced by the
+            // next run of that binary, so at most one copy stays.
+            use std::hash::{Hash, Hasher};
+            let mut h = std::collections::hash_map::DefaultHasher::new();
+            std::env::current_exe().unwrap().hash(&mut h);
+            let tmp = std::env::temp_dir().join(format!("sensorbox-reader-tests-{:016x}", h.finish()));
+            let _ = std::fs::remove_dir_all(&tmp);
+            std::fs::create_dir_all(&tmp).unwrap();
             let mut config = BoxConfig::simulated();
             config.sim.profile = SimProfile::Small;
             config.sim.seed = SEED;
@@ -38,10 +46,9 @@ pub(crate) mod test_session {
             for d in config.devices.iter_mut().filter(|d| d.kind == crate::config::DeviceKind::SimD435) {
                 d.d435 = Some(sensorbox_realsense::D435Settings { global_time: Some(false), ..Default::default() });
             }
-            let out = run(&SimOptions { out_root: tmp.path().into(), name: "reader-tests".into(), duration: Some(3.0), config }).unwrap();
-            (tmp, out.session_dir)
+            let out = run(&SimOptions { out_root: tmp, name: "reader-tests".into(), duration: Some(3.0), config }).unwrap();
+            out.session_dir
         })
-        .1
         .clone()
     }
 }

@@ -45,6 +45,20 @@ pub fn python_readers_available() -> bool {
     ok
 }
 
+/// The test venv's python3 (tests/run-all.sh makes it), else python3 on PATH, if it imports
+/// `modules` (`"plyfile, numpy"`); else a logged skip (a failure with
+/// SENSORBOX_REQUIRE_TEST_DATA set: tests/support).
+pub fn python_with(modules: &str) -> Option<PathBuf> {
+    let venv = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("target/test-venv/bin/python3");
+    for py in [venv, PathBuf::from("python3")] {
+        if Command::new(&py).args(["-c", &format!("import {modules}")]).output().is_ok_and(|o| o.status.success()) {
+            return Some(py);
+        }
+    }
+    sensorbox_test_support::skip(&format!("python3 with {modules} is missing (tests/run-all.sh installs it in target/test-venv): the independent check did not run"));
+    None
+}
+
 /// A TCP port free on the loopback now.
 pub fn free_port() -> u16 {
     TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
@@ -72,4 +86,19 @@ pub fn camera_info(data: &[u8]) -> (u32, u32, String, Vec<f64>, [f64; 9]) {
     let n = r.u32().unwrap() as usize;
     let d = (0..n).map(|_| r.f64().unwrap()).collect();
     (width, height, model, d, r.f64_array::<9>().unwrap())
+}
+
+/// A scratch folder shared by the tests of one binary (`target_tmp` is the test's
+/// `env!("CARGO_TARGET_TMPDIR")`), emptied at first use. Why not a `TempDir` in a static:
+/// statics are never dropped, so each run left its sessions in /tmp (435 MB a run for
+/// tests/mapping.rs) until the disk filled; this folder is replaced by the next run instead.
+pub fn scratch(target_tmp: &str, name: &str) -> PathBuf {
+    let dir = std::path::Path::new(target_tmp).join(name);
+    match std::fs::remove_dir_all(&dir) {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+        Err(e) => panic!("{}: clearing the shared scratch folder: {e}", dir.display()),
+    }
+    std::fs::create_dir_all(&dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display()));
+    dir
 }
