@@ -13,7 +13,7 @@ use cli::batch::{batch_cmd, BatchCommand};
 use cli::ctl::{ctl_cmd, CtlCommand};
 use cli::demo::demo;
 use cli::reader::{export_cmd, fuse_cmd, map_cmd, mesh_cmd, sync_cmd};
-use cli::session::{import_bag, inspect_path, print_report, recover_cmd};
+use cli::session::{import_bag, import_rosbag, inspect_path, print_report, recover_cmd};
 
 use sensorbox::config::{BoxConfig, SimProfile};
 use sensorbox::sim::run::{self as simrun, SimOptions};
@@ -173,6 +173,29 @@ enum Command {
         /// Box configuration: devices named as the bags get their mount from it.
         #[arg(long)]
         config: Option<PathBuf>,
+    },
+    /// Turn ROS 1 (.bag) or ROS 2 (.mcap, .db3, rosbag2 folder) recordings of sensor_msgs/Imu,
+    /// sensor_msgs/NavSatFix and nav_msgs/Odometry into a session for `fuse` (topics found by
+    /// type unless given; mounts from /tf_static, else the IMU's estimated; what was done in
+    /// SESSION/import.json).
+    ImportRosbag {
+        /// Recordings (a role found in an earlier one is not taken again).
+        #[arg(required = true)]
+        bags: Vec<PathBuf>,
+        /// Folder in which the session folder `<YYYYmmdd-HHMMSS>-<name>` is created.
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value = "rosbag")]
+        name: String,
+        /// The sensor_msgs/Imu topic (default: the one with most messages).
+        #[arg(long)]
+        imu: Option<String>,
+        /// The sensor_msgs/NavSatFix topic.
+        #[arg(long)]
+        fix: Option<String>,
+        /// The nav_msgs/Odometry topic (relative odometry: wheel or visual).
+        #[arg(long)]
+        odom: Option<String>,
     },
     /// The multi-view map of a session: depth of every camera in `w`, coloured, voxel-merged;
     /// PLY, LAS, optional PCD and top-view renders (RGB, GRVI, elevation). See docs/mapping.md.
@@ -370,6 +393,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             export_cmd(&session, out, &formats, streams, &sync, frame, trajectory, png, threads, json)
         }
         Command::ImportBag { bags, out, name, config } => import_bag(&bags, &out, &name, config.as_deref()),
+        Command::ImportRosbag { bags, out, name, imu, fix, odom } => import_rosbag(&bags, &out, &name, sensorbox::session::import_ros::TopicChoice { imu, fix, odometry: odom }),
         Command::Map(args) => map_cmd(&args),
         Command::Mesh(args) => mesh_cmd(&args),
         Command::Batch { command } => batch_cmd(command),

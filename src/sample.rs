@@ -107,6 +107,9 @@ pub enum Payload {
     MagneticField(MagneticField),
     Odometry(Odometry),
     Fix(GnssFix),
+    /// A position fix as another system recorded it (`sensor_msgs/NavSatFix`, written field
+    /// for field: an imported ROS recording's status and covariance type are kept).
+    NavSatFix(NavSatFix),
     /// Calibration of an image stream, sent with each of its frames (as `camera_info`).
     CameraInfo(Arc<Intrinsics>),
     /// Bytes exactly as read from a serial device, for decoding again later.
@@ -277,6 +280,20 @@ pub struct GnssFix {
     pub vel_enu: Vec3,
     /// 1-sigma speed accuracy, m/s.
     pub s_acc_mps: f64,
+}
+
+/// `sensor_msgs/NavSatFix` as recorded by any receiver: status -1 no fix, 0 fix, 1 SBAS, 2
+/// GBAS (RTK); covariance type 0 unknown, 1 approximated, 2 diagonal known, 3 known.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NavSatFix {
+    pub status: i8,
+    pub service: u16,
+    pub latitude: f64,
+    pub longitude: f64,
+    pub altitude: f64,
+    /// ENU, row-major 3x3, m².
+    pub position_covariance: [f64; 9],
+    pub position_covariance_type: u8,
 }
 
 /// An unset covariance (`-1` in the first element), as `sensor_msgs` defines it.

@@ -276,12 +276,15 @@ fn fuse_end_to_end_without_a_t265_and_refuses_a_session_without_an_imu() {
     // Without a T265 the GNSS + IMU baseline is the EIF itself.
     assert_eq!(r["sources"]["gnss_imu"]["ape_rmse"], r["sources"]["eif"]["ape_rmse"]);
     assert!(r["sources"]["rtk_fixed"]["samples"].as_u64().unwrap() <= r["sources"]["rtk_gps"]["samples"].as_u64().unwrap());
-    assert_eq!(r["params_source"], "built-in defaults");
+    assert_eq!(r["params_source"], "built-in defaults (MTi-300, ZED-F9P, T265)");
     assert_eq!(r["params"]["t265_pose_var_high"], 0.01);
     assert_eq!(r["sources"]["t265"]["available"], false);
     assert_eq!(r["used"]["t265"], false);
     assert_eq!(r["used"]["imu_orientation"], true);
-    assert!(r["notes"].as_array().unwrap().iter().any(|n| n.as_str().unwrap().contains("no T265")));
+    assert!(r["notes"].as_array().unwrap().iter().any(|n| n.as_str().unwrap().contains("no relative odometry")));
+    // The distance to the fixes is there for every session with fixes (the measure when there
+    // is no ground truth); on RTK it is centimetres.
+    assert!(r["sources"]["eif"]["fix_agreement"]["median_m"].as_f64().unwrap() < 0.1, "{}", r["sources"]["eif"]["fix_agreement"]);
     assert!((r["enu_origin"]["lat_deg"].as_f64().unwrap() - 40.4545).abs() < 0.01);
     // The smoothed source has the same keys as the causal one (NEES too).
     let keys = |v: &serde_json::Value| v.as_object().unwrap().keys().cloned().collect::<Vec<_>>();
@@ -397,7 +400,7 @@ print('ok', n)
     assert_eq!(rc["params"]["gnss_tau_float_s"], 45.0);
     assert_eq!(rc["params"]["t265_noise_floor"], 0.008);
     assert_eq!(rc["params"]["gnss_tau_fixed_s"], r["params"]["gnss_tau_fixed_s"], "keys not given keep their defaults");
-    assert_eq!(rc["params_source"], cfg.display().to_string());
+    assert_eq!(rc["params_source"], format!("{} over the built-in defaults (MTi-300, ZED-F9P, T265)", cfg.display()));
     std::fs::write(&cfg, "[fusion]\ngnss_tau_float_s = 45.0\ngyro_nosie = 1e-4\n").unwrap();
     let out = bin().args(["fuse", "--out"]).arg(tmp.path().join("report-bad")).arg("--config").arg(&cfg).arg(&dir).output().unwrap();
     assert!(!out.status.success());

@@ -1,4 +1,4 @@
-//! The commands on recorded sessions: `info`, `recover`, `import-bag`.
+//! The commands on recorded sessions: `info`, `recover`, `import-bag`, `import-rosbag`.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -18,6 +18,22 @@ pub(crate) fn import_bag(bags: &[PathBuf], out: &Path, name: &str, config: Optio
         println!("{device}: {n} samples");
     }
     println!("session: {}", outcome.session_dir.display());
+    Ok(ExitCode::SUCCESS)
+}
+
+pub(crate) fn import_rosbag(bags: &[PathBuf], out: &Path, name: &str, choice: sensorbox::session::import_ros::TopicChoice) -> Result<ExitCode> {
+    let r = sensorbox::session::import_ros::import_rosbags(bags, out, name, &choice)?;
+    for (role, t) in &r.imported {
+        let others = if t.other_candidates.is_empty() { String::new() } else { format!(" (also of that type: {})", t.other_candidates.join(", ")) };
+        println!("{role}: {} ({}, frame {}): {} messages{others}", t.bag_topic, t.datatype, t.frame_id, t.messages);
+    }
+    for (role, m) in &r.mounts {
+        println!("mount of {role}: {} (roll {:.1}, pitch {:.1}, yaw {:.1} deg): {}", m.source, m.roll_deg, m.pitch_deg, m.yaw_deg, m.detail);
+    }
+    for l in &r.left_out {
+        println!("left out: {l}");
+    }
+    println!("session: {}", r.session_dir.display());
     Ok(ExitCode::SUCCESS)
 }
 

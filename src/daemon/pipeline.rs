@@ -434,7 +434,7 @@ fn payload_bytes(p: &Payload) -> u64 {
         Payload::Odometry(_) => 730,
         Payload::Twist(_) => 370,
         Payload::CameraInfo(_) => 400,
-        Payload::Fix(_) | Payload::MagneticField(_) | Payload::Diagnostic(_) => 140,
+        Payload::Fix(_) | Payload::NavSatFix(_) | Payload::MagneticField(_) | Payload::Diagnostic(_) => 140,
     }
 }
 

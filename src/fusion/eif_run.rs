@@ -160,8 +160,14 @@ fn run(inp: &Inputs, origin: Option<&EnuFrame>, params: &EifParams, use_: Sensor
     // Initial state at the first IMU sample.
     let first = inp.imu[0];
     let t0 = first.t_ns;
+    // The AHRS heading's variance, raised to the least the parameters allow.
+    let heading_floor = |mut c: M3| {
+        c[2][2] = c[2][2].max(params.ahrs_heading_sigma_min.powi(2));
+        c
+    };
     let (q0, tilt_sigma, yaw_sigma, mut yaw_unknown) = match inp.imu.iter().take_while(|s| s.t_ns - t0 < 1_000_000_000).find_map(|s| s.orientation) {
         Some((q, c)) => {
+            let c = heading_floor(c);
             stats.initial_orientation_source = "IMU orientation (AHRS)".into();
             (q, c[0][0].max(c[1][1]).sqrt().max(1e-3), c[2][2].sqrt().max(1e-3), false)
         }
@@ -238,7 +244,7 @@ fn run(inp: &Inputs, origin: Option<&EnuFrame>, params: &EifParams, use_: Sensor
                 if let Some((q, c)) = s.orientation {
                     if t - last_ahrs >= ahrs_ns && !yaw_unknown {
                         last_ahrs = t;
-                        let m = f.orientation(q, &linalg::scale3(&c, ahrs_inflation));
+                        let m = f.orientation(q, &linalg::scale3(&heading_floor(c), ahrs_inflation));
                         stats.imu_orientation.add(f.update(&[m])[0]);
                     } else {
                         stats.imu_orientation.not_fused += 1;

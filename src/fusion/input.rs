@@ -18,6 +18,7 @@ use crate::reader::trajectory::Trajectory;
 use crate::session::ros2::decode;
 
 use super::eif::GnssRegime;
+use super::params::{EifParams, SensorClass};
 use super::linalg::{m3_from_row_major, M3};
 
 #[derive(Debug, thiserror::Error)]
@@ -96,6 +97,10 @@ pub struct StreamCount {
     /// Samples whose stamp was earlier than the previous one of the same stream (placed by
     /// time in the merge).
     pub out_of_order: u64,
+    /// Samples kept with an assumption in place of a missing part, by what was assumed (a
+    /// fix recorded without a covariance).
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub assumed: BTreeMap<String, u64>,
 }
 
 impl StreamCount {
@@ -104,6 +109,9 @@ impl StreamCount {
     }
     pub fn reject(&mut self, why: &str) {
         *self.rejected.entry(why.into()).or_default() += 1;
+    }
+    pub fn assume(&mut self, what: &str) {
+        *self.assumed.entry(what.into()).or_default() += 1;
     }
     pub fn rejected_total(&self) -> u64 {
         self.rejected.values().sum()
@@ -132,10 +140,69 @@ pub struct Inputs {
     pub span_ns: (i64, i64),
     /// The session's static transforms (written again beside the fused trajectory).
     pub frames: Vec<crate::session::ros2::encode::StaticTransform>,
+    /// The white noise the IMU's messages report, when they report one.
+    pub imu_noise_reported: Option<ReportedImuNoise>,
+    /// What the relative odometry (`t265`) is: the box's T265, or odometry imported from a
+    /// recording (wheel or visual).
+    pub relative: RelativeOdometry,
+}
+
+/// The relative-odometry source a session has; it names its comparison track.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum RelativeOdometry {
+    #[default]
+    T265,
+    /// `nav_msgs/Odometry` of another device (an imported recording's wheel odometry).
+    Odometry,
+}
+
+impl RelativeOdometry {
+    /// The report's key of its track (`sources.t265`, `sources.odometry`) and its file stem.
+    pub fn key(self) -> &'static str {
+        match self {
+            RelativeOdometry::T265 => "t265",
+            RelativeOdometry::Odometry => "odometry",
+        }
+    }
+    /// The plots' label.
+    pub fn label(self) -> &'static str {
+        match self {
+            RelativeOdometry::T265 => "T265",
+            RelativeOdometry::Odometry => "ODOMETRY",
+        }
+    }
+}
+
+/// What an IMU's own messages say of its noise: the median per-sample variance of its rates
+/// and accelerations (the mean of each covariance's diagonal) and its sample rate.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ReportedImuNoise {
+    pub gyro_var: f64,
+    pub accel_var: f64,
+    pub rate_hz: f64,
+}
+
+impl ReportedImuNoise {
+    /// Noise densities (rad/s/√Hz, m/s²/√Hz) of a per-sample sigma at the sample rate, as
+    /// Kalibr's IMU noise model relates them (`sigma_discrete = density · √rate`).
+    pub fn densities(&self) -> (f64, f64) {
+        ((self.gyro_var / self.rate_hz).sqrt(), (self.accel_var / self.rate_hz).sqrt())
+    }
+}
+
+fn median(mut v: Vec<f64>) -> Option<f64> {
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    Some(v[v.len() / 2])
 }
 
 /// A T265 step faster than this is a relocalisation jump, not motion.
 const MAX_T265_SPEED: f64 = 20.0;
+
+/// `sensor_msgs/NavSatFix` `position_covariance_type` UNKNOWN.
+const COVARIANCE_TYPE_UNKNOWN: u8 = 0;
 
 impl Inputs {
     /// Drops T265 poses that jump (relocalisation): the chain continues from the last good one.
@@ -243,7 +310,21 @@ fn read_checked(s: &SessionReader, device: &str, streams: &mut [&mut CheckedStre
 }
 
 impl Inputs {
+    /// Which sensors' defaults suit the session: by its IMU's device kind.
+    pub fn sensor_class(dir: &std::path::Path) -> Result<SensorClass, FusionError> {
+        let m = crate::session::manifest::Manifest::load(dir).map_err(ReaderError::from)?;
+        let kind = m.streams.values().find(|i| i.ros_type == "sensor_msgs/msg/Imu").and_then(|i| m.devices.get(&i.device)).map(|d| d.kind.clone()).unwrap_or_default();
+        Ok(if kind.is_empty() { SensorClass::Box } else { SensorClass::of_imu_kind(&kind) })
+    }
+
+    /// [`Inputs::load_with`] with the box's default parameters.
     pub fn load(dir: &std::path::Path) -> Result<Inputs, FusionError> {
+        Inputs::load_with(dir, &EifParams::default())
+    }
+
+    /// The session's streams, checked; `params` gives what is assumed where a sample lacks a
+    /// part (the accuracy of a fix recorded without a covariance).
+    pub fn load_with(dir: &std::path::Path, params: &EifParams) -> Result<Inputs, FusionError> {
         let s = SessionReader::open(dir)?;
         let start = s.manifest.session.start_ns;
         let stop = s.manifest.session.stop_ns.unwrap_or(i64::MAX - STAMP_MARGIN_NS);
@@ -262,8 +343,17 @@ impl Inputs {
             inp.imu_mount = mount;
             let span = inp.span_ns;
             let imu = &mut inp.imu;
+            let (mut gyro_vars, mut accel_vars) = (Vec::new(), Vec::new());
             let mut stream = CheckedStream::new(&topic, |m, c| {
                 let d = decode::imu(m.data).map_err(|_| "undecodable")?;
+                let diag = |c: &[f64; 9]| (c[0] + c[4] + c[8]) / 3.0;
+                let (gv, av) = (diag(&d.angular_velocity_cov), diag(&d.linear_acceleration_cov));
+                if gv.is_finite() && gv > 0.0 && d.angular_velocity_cov[0] > 0.0 {
+                    gyro_vars.push(gv);
+                }
+                if av.is_finite() && av > 0.0 && d.linear_acceleration_cov[0] > 0.0 {
+                    accel_vars.push(av);
+                }
                 if !in_span(d.stamp_ns, span) {
                     return Err("stamp outside the session");
                 }
@@ -276,6 +366,11 @@ impl Inputs {
                 let oc = m3_from_row_major(&d.orientation_cov);
                 let orientation = if d.orientation_cov[0] < 0.0 {
                     None // "no orientation estimate" (sensor_msgs/Imu convention)
+                } else if d.orientation_cov.iter().all(|&x| x == 0.0) {
+                    // "Covariance unknown" (sensor_msgs/Imu): an orientation of unknown
+                    // accuracy is not fused; the rates and accelerations are.
+                    c.assume("orientation covariance unknown: orientation not fused");
+                    None
                 } else if !finite_q(d.orientation) || (d.orientation.norm() - 1.0).abs() > 0.05 || !cov_ok(&oc) {
                     c.reject("orientation not a unit quaternion (kept rates)");
                     None
@@ -293,6 +388,12 @@ impl Inputs {
             });
             inp.losses.extend(read_checked(&s, &dev, &mut [&mut stream])?);
             inp.counts.insert("imu".into(), stream.into_count());
+            let (first, last) = (inp.imu.iter().map(|x| x.t_ns).min(), inp.imu.iter().map(|x| x.t_ns).max());
+            if let (Some(g), Some(a), Some(t0), Some(t1)) = (median(gyro_vars), median(accel_vars), first, last) {
+                if t1 > t0 && inp.imu.len() > 1 {
+                    inp.imu_noise_reported = Some(ReportedImuNoise { gyro_var: g, accel_var: a, rate_hz: (inp.imu.len() - 1) as f64 / ((t1 - t0) as f64 * 1e-9) });
+                }
+            }
         }
 
         // GNSS: fix, velocity, RTK state.
@@ -305,7 +406,11 @@ impl Inputs {
             let mut raw_fixes = Vec::new();
             let span = inp.span_ns;
             let vels = &mut inp.vels;
-            let mut fix_stream = CheckedStream::new(&topic, |m, _| {
+            let unknown_cov = {
+                let (h, v) = (params.fix_sigma_unknown_h.powi(2), params.fix_sigma_unknown_v.powi(2));
+                [[h, 0.0, 0.0], [0.0, h, 0.0], [0.0, 0.0, v]]
+            };
+            let mut fix_stream = CheckedStream::new(&topic, |m, c| {
                 let d = decode::nav_sat_fix(m.data).map_err(|_| "undecodable")?;
                 let cov = m3_from_row_major(&d.position_cov);
                 if !d.latitude.is_finite() || !d.longitude.is_finite() || !d.altitude.is_finite() {
@@ -320,9 +425,14 @@ impl Inputs {
                 if !in_span(d.stamp_ns, span) {
                     return Err("stamp outside the session");
                 }
-                if d.position_cov_type == 0 || !cov_ok(&cov) {
+                let cov = if d.position_cov_type == COVARIANCE_TYPE_UNKNOWN {
+                    c.assume("covariance unknown: fix_sigma_unknown_h/_v");
+                    unknown_cov
+                } else if cov_ok(&cov) {
+                    cov
+                } else {
                     return Err("no usable covariance");
-                }
+                };
                 let t = d.stamp_ns;
                 raw_fixes.push((d, m.sequence, m.log_time, cov));
                 Ok(Some(t))
@@ -381,6 +491,9 @@ impl Inputs {
         let is_t265 = |t: &str, d: &str| crate::session::topics::is_odometry_topic(t) || s.manifest.devices.get(d).is_some_and(|x| x.kind.contains("t265"));
         if let Some((topic, dev)) = find_stream(&s, "nav_msgs/msg/Odometry", is_t265) {
             inp.t265_mount = mount_of(&dev);
+            if !s.manifest.devices.get(&dev).is_some_and(|x| x.kind.contains("t265")) {
+                inp.relative = RelativeOdometry::Odometry;
+            }
             let span = inp.span_ns;
             let t265 = &mut inp.t265;
             let mut stream = CheckedStream::new(&topic, |m, _| {

@@ -30,6 +30,60 @@ pub struct LoopMetrics {
     pub sigma_u: f64,
 }
 
+/// How close a track stays to the GNSS fixes (the measure for a recording without ground
+/// truth): the distance of the box's position, interpolated at each fix's stamp, to that fix
+/// (moved to `sb` by the lever arm as the fix was fused). Fixes the track does not span, or
+/// where it has a gap, are not covered.
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct FixAgreement {
+    pub fixes: usize,
+    pub covered: usize,
+    /// Horizontal distance, m.
+    pub median_m: f64,
+    pub p95_m: f64,
+    pub max_m: f64,
+    /// 3-D distance, m.
+    pub median_3d_m: f64,
+    pub max_3d_m: f64,
+}
+
+impl FixAgreement {
+    pub fn covered_share(&self) -> f64 {
+        if self.fixes == 0 { 0.0 } else { self.covered as f64 / self.fixes as f64 }
+    }
+}
+
+/// Track samples further apart than this around a fix leave it uncovered.
+const FIX_AGREEMENT_GAP_NS: i64 = 500_000_000;
+
+/// [`FixAgreement`] of `t` with fixes given as (stamp, position of `sb` in `w`).
+pub fn fix_agreement(t: &Trajectory, fixes: &[(i64, Vec3)]) -> Option<FixAgreement> {
+    let (mut h, mut d3) = (Vec::with_capacity(fixes.len()), Vec::with_capacity(fixes.len()));
+    for &(ts, p) in fixes {
+        if let Some(q) = t.interpolate(ts, FIX_AGREEMENT_GAP_NS) {
+            let d = q.translation - p;
+            h.push(d.x.hypot(d.y));
+            d3.push(d.norm());
+        }
+    }
+    if h.is_empty() {
+        return None;
+    }
+    let q = |v: &mut Vec<f64>, p: f64| {
+        v.sort_by(f64::total_cmp);
+        v[((v.len() - 1) as f64 * p).round() as usize]
+    };
+    Some(FixAgreement {
+        fixes: fixes.len(),
+        covered: h.len(),
+        median_m: q(&mut h, 0.5),
+        p95_m: q(&mut h, 0.95),
+        max_m: q(&mut h, 1.0),
+        median_3d_m: q(&mut d3, 0.5),
+        max_3d_m: q(&mut d3, 1.0),
+    })
+}
+
 /// Discrepancy between the first and last positions (a closed loop ends where it started) and
 /// the standard deviation of the altitude over the whole path.
 pub fn loop_metrics(t: &Trajectory) -> Option<LoopMetrics> {

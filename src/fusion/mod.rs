@@ -42,26 +42,60 @@ use eif_run::{EifRun, SmoothedRun};
 /// Folder (inside the session) for the report and the exchange files, unless `--out` is given.
 pub const FUSION_DIR: &str = "fusion";
 
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Default)]
 pub struct FuseOptions {
     /// Where report and exchange files go (default `SESSION/fusion`).
     pub out: Option<PathBuf>,
-    pub params: EifParams,
-    /// Where `params` came from, for the report: `built-in defaults` or the config file.
-    pub params_source: String,
-}
-
-impl Default for FuseOptions {
-    fn default() -> Self {
-        FuseOptions { out: None, params: EifParams::default(), params_source: "built-in defaults".into() }
-    }
+    /// A `[fusion]` file (its text, read once): its keys over the defaults of the session's
+    /// sensors ([`params::SensorClass`]). None: those defaults.
+    pub config: Option<(PathBuf, String)>,
 }
 
 impl FuseOptions {
-    /// Parameters from the `[fusion]` section of `config`, else the built-in defaults.
+    /// With the `[fusion]` section of `config`, read and checked now (a wrong key fails before
+    /// any session is read).
     pub fn with_config(out: Option<PathBuf>, config: Option<&Path>) -> Result<FuseOptions, crate::config::ConfigError> {
-        let Some(path) = config else { return Ok(FuseOptions { out, ..Default::default() }) };
-        Ok(FuseOptions { out, params: EifParams::load(path)?, params_source: path.display().to_string() })
+        let Some(path) = config else { return Ok(FuseOptions { out, config: None }) };
+        let text = std::fs::read_to_string(path).map_err(|source| crate::config::ConfigError::Read { path: path.into(), source })?;
+        EifParams::parse(&text, path)?;
+        Ok(FuseOptions { out, config: Some((path.to_path_buf(), text)) })
+    }
+
+    /// The parameters for a session whose IMU is of `class`, and where they came from.
+    pub fn params_for(&self, class: params::SensorClass) -> (EifParams, String) {
+        let base = class.defaults();
+        match &self.config {
+            None => (base, class.describe().into()),
+            Some((path, text)) => {
+                let p = EifParams::parse_over(text, path, &base).expect("checked when the options were made");
+                (p, format!("{} over the {}", path.display(), class.describe()))
+            }
+        }
+    }
+
+    /// An IMU of unknown make that reports its own noise in its messages: its noise densities
+    /// from those reports (unless the config file gives them), said in `source`. The box's
+    /// MTi-300 keeps its datasheet figures (its driver writes no measured covariance).
+    pub fn adopt_reported_noise(&self, class: params::SensorClass, inp: &Inputs, params: &mut EifParams, source: &mut String) {
+        let (params::SensorClass::Unknown, Some(r)) = (class, inp.imu_noise_reported) else { return };
+        let given = |key: &str| self.config.as_ref().is_some_and(|(_, text)| params::fusion_keys(text).iter().any(|k| k == key));
+        let (g, a) = r.densities();
+        let mut took = Vec::new();
+        if !given("gyro_noise") {
+            params.gyro_noise = g;
+            took.push("gyro_noise");
+        }
+        if !given("accel_noise") {
+            params.accel_noise = a;
+            took.push("accel_noise");
+        }
+        if !took.is_empty() {
+            source.push_str(&format!(
+                "; {} from the IMU's reported covariances (per-sample sigma / sqrt({:.1} Hz), Kalibr's noise model)",
+                took.join(" and "),
+                r.rate_hz
+            ));
+        }
     }
 }
 
@@ -131,9 +165,25 @@ pub fn compute_in(inp: &Inputs, params: &EifParams, scratch_dir: &Path) -> Resul
     };
     let rtk_fixed = Trajectory::from_samples(&rtk.frame, &rtk.child_frame, rtk.samples.iter().filter(|s| regime_at(s.t_ns) == Some(GnssRegime::Fixed)).cloned().collect());
     let mut sources = BTreeMap::new();
-    for (name, traj) in [("rtk_gps", &rtk), ("rtk_fixed", &rtk_fixed), ("t265", &t265), ("gnss_imu", &gnss_imu.traj), ("eif", &eif.traj), ("smoothed", &smoothed.traj)] {
+    // Each fix as `sb`'s position (the lever arm taken off along the fused orientation).
+    let fixes_sb: Vec<(i64, crate::geom::Vec3)> = match enu {
+        Some(o) => inp
+            .fixes
+            .iter()
+            .map(|f| {
+                let q = eif.traj.interpolate(f.t_ns, 1_000_000_000).map(|p| p.rotation).unwrap_or(crate::geom::Quat::IDENTITY);
+                (f.t_ns, o.to_enu(f.lat, f.lon, f.height) - q.rotate(inp.gnss_lever))
+            })
+            .collect(),
+        None => Vec::new(),
+    };
+    for (name, traj) in [("rtk_gps", &rtk), ("rtk_fixed", &rtk_fixed), (inp.relative.key(), &t265), ("gnss_imu", &gnss_imu.traj), ("eif", &eif.traj), ("smoothed", &smoothed.traj)] {
         let tm = truth.as_ref().map(|g| metrics::truth_metrics(traj, g, &regime_at));
-        sources.insert(name.to_string(), SourceReport::new(traj, tm));
+        let mut r = SourceReport::new(traj, tm);
+        if name != "rtk_gps" && name != "rtk_fixed" {
+            r.fix_agreement = metrics::fix_agreement(traj, &fixes_sb);
+        }
+        sources.insert(name.to_string(), r);
     }
     for (name, traj) in [("eif", &eif.traj), ("gnss_imu", &gnss_imu.traj), ("smoothed", &smoothed.traj)] {
         if let (Some(g), Some(r)) = (&truth, sources.get_mut(name)) {
@@ -151,11 +201,14 @@ pub fn compute_in(inp: &Inputs, params: &EifParams, scratch_dir: &Path) -> Resul
 /// Reads a session, fuses it, writes `SESSION/eif.mcap` and the report files.
 pub fn fuse(session: &Path, opts: &FuseOptions) -> Result<FusionOutcome, FusionError> {
     let t_read = Instant::now();
-    let inp = Inputs::load(session)?;
+    let class = Inputs::sensor_class(session)?;
+    let (mut params, mut params_source) = opts.params_for(class);
+    let inp = Inputs::load_with(session, &params)?;
+    opts.adopt_reported_noise(class, &inp, &mut params, &mut params_source);
     let read_s = t_read.elapsed().as_secs_f64();
     let t_fuse = Instant::now();
     // The scratch file beside the output it serves (removed when the smoother is done).
-    let c = compute_in(&inp, &opts.params, session)?;
+    let c = compute_in(&inp, &params, session)?;
     let fuse_s = t_fuse.elapsed().as_secs_f64();
     let enu = c.origin.as_ref().map(|o| &o.0);
 
@@ -164,7 +217,7 @@ pub fn fuse(session: &Path, opts: &FuseOptions) -> Result<FusionOutcome, FusionE
     let mcap = output::write_mcap(session, &tracks, enu, &inp.frames)?;
     let out_dir = opts.out.clone().unwrap_or_else(|| session.join(FUSION_DIR));
     std::fs::create_dir_all(&out_dir).map_err(|source| FusionError::Io { path: out_dir.clone(), what: "creating the output folder".into(), source })?;
-    for (name, traj) in [("eif", &c.eif.traj), ("smoothed", &c.smoothed.traj), ("rtk_gps", &c.rtk), ("t265", &c.t265), ("gnss_imu", &c.gnss_imu.traj)] {
+    for (name, traj) in [("eif", &c.eif.traj), ("smoothed", &c.smoothed.traj), ("rtk_gps", &c.rtk), (inp.relative.key(), &c.t265), ("gnss_imu", &c.gnss_imu.traj)] {
         if traj.is_empty() {
             continue;
         }
@@ -184,11 +237,11 @@ pub fn fuse(session: &Path, opts: &FuseOptions) -> Result<FusionOutcome, FusionE
         }
     }
     let t0 = c.eif.stats.start_ns;
-    report::plots(&out_dir, &c.rtk, &c.t265, &c.eif.traj, &c.smoothed.traj, c.truth.as_ref(), &c.regimes, t0)
+    report::plots(&out_dir, &c.rtk, (&c.t265, inp.relative.label()), &c.eif.traj, &c.smoothed.traj, c.truth.as_ref(), &c.regimes, t0)
         .map_err(|reason| FusionError::Plot { path: out_dir.clone(), reason })?;
     let write_s = t_write.elapsed().as_secs_f64();
 
-    let report = build_report(session, &inp, &c, opts, [("read", read_s), ("fuse", fuse_s), ("write", write_s)]);
+    let report = build_report(session, &inp, &c, (params, params_source), [("read", read_s), ("fuse", fuse_s), ("write", write_s)]);
     let json = serde_json::to_string_pretty(&report).unwrap_or_default();
     output::write_file(&out_dir.join("report.json"), json.as_bytes())?;
     output::write_file(&out_dir.join("report.md"), report.markdown().as_bytes())?;
@@ -196,7 +249,7 @@ pub fn fuse(session: &Path, opts: &FuseOptions) -> Result<FusionOutcome, FusionE
     Ok(FusionOutcome { report, out_dir, mcap, eif: c.eif, smoothed: c.smoothed, rtk: c.rtk, t265: c.t265, truth: c.truth })
 }
 
-fn build_report(session: &Path, inp: &Inputs, c: &Computed, opts: &FuseOptions, timing: [(&str, f64); 3]) -> Report {
+fn build_report(session: &Path, inp: &Inputs, c: &Computed, (params, params_source): (EifParams, String), timing: [(&str, f64); 3]) -> Report {
     let span = c.eif.traj.span().unwrap_or((0, 0));
     let mut notes = Vec::new();
     let used = Used {
@@ -214,11 +267,11 @@ fn build_report(session: &Path, inp: &Inputs, c: &Computed, opts: &FuseOptions, 
     for w in inp.fixes.windows(2) {
         let gap = (w[1].t_ns - w[0].t_ns) as f64 * 1e-9;
         if gap > 2.0 {
-            notes.push(format!("no GNSS fix for {gap:.1} s from t = {:.1} s: IMU and T265 carried the estimate", (w[0].t_ns - span.0) as f64 * 1e-9));
+            notes.push(format!("no GNSS fix for {gap:.1} s from t = {:.1} s: IMU and {} carried the estimate", (w[0].t_ns - span.0) as f64 * 1e-9, inp.relative.label().to_lowercase()));
         }
     }
     if inp.t265.is_empty() {
-        notes.push("no T265: no T265-only track and no displacement updates".into());
+        notes.push("no relative odometry (T265 or imported): no odometry-only track and no displacement updates".into());
     }
     if !used.imu_orientation {
         notes.push(format!("no IMU orientation: initial orientation from {}", c.eif.stats.initial_orientation_source));
@@ -249,8 +302,8 @@ fn build_report(session: &Path, inp: &Inputs, c: &Computed, opts: &FuseOptions, 
         smoother: c.smoothed.stats.clone(),
         rtk_time_s,
         notes,
-        params: opts.params.clone(),
-        params_source: opts.params_source.clone(),
+        params,
+        params_source,
         timing_s: timing.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
     }
 }

@@ -68,6 +68,12 @@ pub struct EifParams {
     pub ahrs_interval_s: f64,
     #[serde(deserialize_with = "positive")]
     pub ahrs_correlation_s: f64,
+    /// Least 1-sigma heading error of the AHRS orientation, rad: the reported heading
+    /// variance is raised to this when below. 0 for the MTi-300 (its covariance is used as
+    /// reported); an unknown IMU's heading is magnetic, and a vehicle's motors and steel bend
+    /// the field it reads.
+    #[serde(deserialize_with = "non_negative")]
+    pub ahrs_heading_sigma_min: f64,
     /// Share of the receiver's variance that is white; the rest is the correlated error.
     #[serde(deserialize_with = "fraction")]
     pub gnss_white_fraction: f64,
@@ -78,6 +84,15 @@ pub struct EifParams {
     pub gnss_tau_float_s: f64,
     #[serde(deserialize_with = "positive")]
     pub gnss_tau_standalone_s: f64,
+    /// 1-sigma horizontal (per axis) and vertical error, m, of a fix recorded without a
+    /// covariance (`sensor_msgs/NavSatFix` covariance type UNKNOWN): GPS SPS Performance
+    /// Standard, 4th ed. (2008): well-designed receivers achieve 3 m horizontal and 5 m
+    /// vertical 95 % of the time; taken as 1-sigma (a margin of about two for an unknown
+    /// receiver, multipath and a recording's antenna).
+    #[serde(deserialize_with = "positive")]
+    pub fix_sigma_unknown_h: f64,
+    #[serde(deserialize_with = "positive")]
+    pub fix_sigma_unknown_v: f64,
     /// Mahalanobis gate for a 3-D measurement (chi-square, 3 dof, p = 0.9999).
     #[serde(deserialize_with = "positive")]
     pub gate_chi2_3: f64,
@@ -109,14 +124,95 @@ impl Default for EifParams {
             t265_keyframe_s: 0.2,
             ahrs_interval_s: 1.0,
             ahrs_correlation_s: 30.0,
+            ahrs_heading_sigma_min: 0.0,
             gnss_white_fraction: 0.25,
             gnss_tau_fixed_s: 5.0,
             gnss_tau_float_s: 30.0,
             gnss_tau_standalone_s: 120.0,
+            fix_sigma_unknown_h: 3.0,
+            fix_sigma_unknown_v: 5.0,
             gate_chi2_3: 21.11,
             max_block_s: 0.02,
         }
     }
+}
+
+/// Which built-in defaults a session gets: the box's MTi-300 and T265, or, for a session
+/// whose IMU is not an MTi-300 (an imported ROS recording), an unknown IMU and odometry.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SensorClass {
+    /// The box: MTi-300, ZED-F9P, T265 (the datasheet figures above).
+    Box,
+    /// An IMU and relative odometry of unknown make.
+    Unknown,
+}
+
+impl SensorClass {
+    /// The class of a session's IMU by its device kind (`mti300`, `sim-mti300`: the box).
+    pub fn of_imu_kind(kind: &str) -> SensorClass {
+        if kind.ends_with("mti300") {
+            SensorClass::Box
+        } else {
+            SensorClass::Unknown
+        }
+    }
+
+    pub fn describe(self) -> &'static str {
+        match self {
+            SensorClass::Box => "built-in defaults (MTi-300, ZED-F9P, T265)",
+            SensorClass::Unknown => "built-in defaults for an unknown IMU and odometry (the session's IMU is not an MTi-300)",
+        }
+    }
+
+    pub fn defaults(self) -> EifParams {
+        match self {
+            SensorClass::Box => EifParams::default(),
+            SensorClass::Unknown => EifParams::unknown_sensors(),
+        }
+    }
+}
+
+impl EifParams {
+    /// Defaults for an IMU and odometry of unknown make: no datasheet, so these are stated
+    /// assumptions of the consumer/automotive MEMS class (docs/fusion.md, "Unknown sensors"),
+    /// not fitted to any recording. The GNSS keys stay: they are receiver-independent or
+    /// come with each fix.
+    pub fn unknown_sensors() -> EifParams {
+        EifParams {
+            // Noise densities 5x the MTi-300's; bias stabilities 20x (turn-on bias larger).
+            gyro_noise: 0.05f64.to_radians(),
+            accel_noise: 300e-6 * G0,
+            gyro_bias: (200.0f64 / 3600.0).to_radians(),
+            accel_bias: 300e-6 * G0,
+            // A magnetic heading on a vehicle: tens of degrees off near motors and steel.
+            ahrs_heading_sigma_min: 30f64.to_radians(),
+            // Wheel odometry: scale from tyre radius (5 %), 5 % of the distance as noise
+            // (skid-steer slip), same keyframes.
+            t265_scale_prior: 0.05,
+            t265_noise_per_m: 0.05,
+            ..EifParams::default()
+        }
+    }
+
+    /// `[fusion]` of `text` laid over `base`: keys the file gives replace base's, the rest
+    /// keep base's (the file checked as [`EifParams::parse`] checks it).
+    pub fn parse_over(text: &str, path: &Path, base: &EifParams) -> Result<EifParams, ConfigError> {
+        let full = EifParams::parse(text, path)?;
+        let keys = fusion_keys(text);
+        let mut out = serde_json::to_value(base).expect("params serialise");
+        let full = serde_json::to_value(&full).expect("params serialise");
+        for k in keys {
+            out[&k] = full[&k].clone();
+        }
+        Ok(serde_json::from_value(out).expect("params from valid params"))
+    }
+}
+
+/// The keys a file's `[fusion]` table gives (none when it does not parse: the file was
+/// checked when it was read).
+pub fn fusion_keys(text: &str) -> Vec<String> {
+    let given: Option<toml::Table> = toml::from_str(text).ok();
+    given.and_then(|t| t.get("fusion").and_then(|f| f.as_table()).map(|t| t.keys().cloned().collect())).unwrap_or_default()
 }
 
 fn number<'de, D: Deserializer<'de>>(d: D, ok: fn(f64) -> bool, what: &str) -> Result<f64, D::Error> {
@@ -190,6 +286,19 @@ mod tests {
             assert!((x - y).abs() <= 1e-6 * y.abs(), "config/fusion.toml {k} = {x}, built-in {y}");
         }
         assert_eq!(a.as_object().unwrap().len(), b.as_object().unwrap().len());
+    }
+
+    #[test]
+    fn a_file_lays_its_keys_over_the_sessions_defaults() {
+        let base = EifParams::unknown_sensors();
+        let p = EifParams::parse_over("[fusion]\ngnss_tau_float_s = 45.0\n", Path::new("f.toml"), &base).unwrap();
+        assert_eq!(p, EifParams { gnss_tau_float_s: 45.0, ..base.clone() });
+        assert_ne!(p.gyro_noise, EifParams::default().gyro_noise, "the unknown IMU's keys are kept, not the MTi-300's");
+        assert!(EifParams::parse_over("[fusion]\ngnss_tau_flaot_s = 45.0\n", Path::new("f.toml"), &base).is_err());
+        assert_eq!(fusion_keys("[fusion]\na = 1\n[other]\nb = 2\n"), ["a"]);
+        assert_eq!(SensorClass::of_imu_kind("sim-mti300"), SensorClass::Box);
+        assert_eq!(SensorClass::of_imu_kind("mti300"), SensorClass::Box);
+        assert_eq!(SensorClass::of_imu_kind("ros-imu"), SensorClass::Unknown);
     }
 
     #[test]

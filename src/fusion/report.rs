@@ -12,7 +12,7 @@ use crate::reader::trajectory::Trajectory;
 
 use super::eif::{EifParams, GnssRegime};
 use super::input::StreamCount;
-use super::metrics::{LoopMetrics, Nees, TruthMetrics};
+use super::metrics::{FixAgreement, LoopMetrics, Nees, TruthMetrics};
 use super::plot::{self, Series};
 use super::eif_run::EifStats;
 use super::rts::SmootherStats;
@@ -37,6 +37,10 @@ pub struct SourceReport {
     pub truth: Option<TruthMetrics>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub nees_position: Option<Nees>,
+    /// Distance to the GNSS fixes (every session with fixes; the measure on recordings
+    /// without ground truth).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub fix_agreement: Option<FixAgreement>,
 }
 
 impl SourceReport {
@@ -52,6 +56,7 @@ impl SourceReport {
             rpe_max: truth.as_ref().map(|m| m.rpe.max),
             truth,
             nees_position: None,
+            fix_agreement: None,
         }
     }
 }
@@ -101,7 +106,7 @@ pub struct Report {
     pub timing_s: BTreeMap<String, f64>,
 }
 
-const ORDER: [(&str, &str); 6] = [("rtk_gps", "RTK-GPS"), ("rtk_fixed", "RTK fixed"), ("t265", "T265"), ("gnss_imu", "GNSS+IMU"), ("eif", "EIF"), ("smoothed", "Smoothed")];
+const ORDER: [(&str, &str); 7] = [("rtk_gps", "RTK-GPS"), ("rtk_fixed", "RTK fixed"), ("t265", "T265"), ("odometry", "Odometry"), ("gnss_imu", "GNSS+IMU"), ("eif", "EIF"), ("smoothed", "Smoothed")];
 
 fn f3(x: Option<f64>) -> String {
     x.map(|v| format!("{v:.3}")).unwrap_or_else(|| "-".into())
@@ -114,10 +119,12 @@ impl Report {
         let _ = writeln!(s, "| Source    | D [m]  | D_EN [m] | D_U [m] | sigma_U [m] | APE RMSE [m] | APE max [m] | RPE RMSE [m] |");
         let _ = writeln!(s, "|-----------|--------|----------|---------|-------------|--------------|-------------|--------------|");
         for (k, name) in ORDER {
-            let Some(r) = self.sources.get(k).filter(|r| r.available) else {
+            // A session has one relative-odometry source: T265 or imported odometry.
+            let Some(r) = self.sources.get(k) else { continue };
+            if !r.available {
                 let _ = writeln!(s, "| {name:<9} | (not available) |");
                 continue;
-            };
+            }
             let t = &r.table1;
             let _ = writeln!(
                 s,
@@ -130,6 +137,15 @@ impl Report {
                 f3(r.ape_max),
                 f3(r.rpe_rmse)
             );
+        }
+        if self.ground_truth.is_none() && self.sources.values().any(|r| r.fix_agreement.is_some()) {
+            let _ = writeln!(s, "\nDistance to the GNSS fixes (no ground truth: how far each track strays from the fixes it was given; horizontal unless 3-D):\n");
+            let _ = writeln!(s, "| Source    | fixes covered | median [m] | p95 [m] | max [m] | 3-D median [m] | 3-D max [m] |");
+            let _ = writeln!(s, "|-----------|---------------|------------|---------|---------|----------------|-------------|");
+            for (k, name) in ORDER {
+                let Some(a) = self.sources.get(k).and_then(|r| r.fix_agreement.as_ref()) else { continue };
+                let _ = writeln!(s, "| {name:<9} | {:>5} / {:<5} | {:>10.2} | {:>7.2} | {:>7.2} | {:>14.2} | {:>11.2} |", a.covered, a.fixes, a.median_m, a.p95_m, a.max_m, a.median_3d_m, a.max_3d_m);
+            }
         }
         if let Some(t) = &self.ground_truth {
             let _ = writeln!(s, "| (truth)   | {:>6.3} | {:>8.3} | {:>7.3} | {:>11.3} | {:>12} | {:>11} | {:>12} |", t.d, t.d_en, t.d_u, t.sigma_u, "-", "-", "-");
@@ -224,12 +240,12 @@ impl Report {
 
 /// The three plots of the report.
 #[allow(clippy::too_many_arguments)]
-pub fn plots(dir: &Path, rtk: &Trajectory, t265: &Trajectory, eif: &Trajectory, smoothed: &Trajectory, truth: Option<&Trajectory>, regimes: &[(i64, GnssRegime)], t0: i64) -> Result<(), String> {
+pub fn plots(dir: &Path, rtk: &Trajectory, (t265, relative_label): (&Trajectory, &'static str), eif: &Trajectory, smoothed: &Trajectory, truth: Option<&Trajectory>, regimes: &[(i64, GnssRegime)], t0: i64) -> Result<(), String> {
     let en = |t: &Trajectory| t.samples.iter().map(|s| (s.pose.translation.x, s.pose.translation.y)).collect::<Vec<_>>();
     let tu = |t: &Trajectory| t.samples.iter().map(|s| ((s.t_ns - t0) as f64 * 1e-9, s.pose.translation.z)).collect::<Vec<_>>();
     let mut series = vec![
         Series { name: "RTK-GPS", colour: plot::BLUE, points: en(rtk) },
-        Series { name: "T265", colour: plot::ORANGE, points: en(t265) },
+        Series { name: relative_label, colour: plot::ORANGE, points: en(t265) },
         Series { name: "EIF", colour: plot::RED, points: en(eif) },
         Series { name: "SMOOTHED", colour: plot::PURPLE, points: en(smoothed) },
     ];
@@ -239,7 +255,7 @@ pub fn plots(dir: &Path, rtk: &Trajectory, t265: &Trajectory, eif: &Trajectory, 
     plot::plot(&dir.join("tracks_en.png"), "EAST-NORTH TRACKS", "EAST (M)", "NORTH (M)", &series, true, &[])?;
     let mut series = vec![
         Series { name: "RTK-GPS", colour: plot::BLUE, points: tu(rtk) },
-        Series { name: "T265", colour: plot::ORANGE, points: tu(t265) },
+        Series { name: relative_label, colour: plot::ORANGE, points: tu(t265) },
         Series { name: "EIF", colour: plot::RED, points: tu(eif) },
         Series { name: "SMOOTHED", colour: plot::PURPLE, points: tu(smoothed) },
     ];

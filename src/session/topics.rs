@@ -24,6 +24,10 @@ pub const GNSS_RAW: &str = "/gnss/raw";
 /// RTCM3 corrections forwarded to the receiver.
 pub const GNSS_RTCM: &str = "/gnss/rtcm";
 
+/// Relative odometry imported from a ROS recording (wheel or visual odometry,
+/// `nav_msgs/Odometry`): fused as the T265's is.
+pub const ODOMETRY: &str = "/odom";
+
 /// The simulator's true pose of `sb` in `w` (`nav_msgs/Odometry`).
 pub const GROUND_TRUTH_ODOM: &str = "/ground_truth/odom";
 /// The fused pose of `sb` in `w` written by `sensorbox fuse` (`nav_msgs/Odometry`).
@@ -46,9 +50,9 @@ pub fn odometry_topic(device: &str) -> String {
     format!("/{device}/odom/sample")
 }
 
-/// Whether `topic` is a tracking camera's odometry topic.
+/// Whether `topic` is relative odometry: a tracking camera's, or [`ODOMETRY`] imported.
 pub fn is_odometry_topic(topic: &str) -> bool {
-    topic.ends_with("/odom/sample")
+    topic.ends_with("/odom/sample") || topic == ODOMETRY
 }
 
 /// A device's own frame, whose pose in [`BOX_FRAME`] is its mount.

@@ -82,7 +82,7 @@ impl<'a> Reader<'a> {
     pub fn bool(&mut self, what: &'static str) -> Result<bool, DecodeError> {
         Ok(self.u8(what)? != 0)
     }
-    little_endian_readers!(u32, i32, u64, f32, f64);
+    little_endian_readers!(u16, u32, i32, u64, f32, f64);
     pub fn time(&mut self, what: &'static str) -> Result<Time, DecodeError> {
         self.array(what).map(Time::from_le)
     }
@@ -321,6 +321,143 @@ pub mod msgs {
         }
     }
 
+    impl Quaternion {
+        pub fn read(r: &mut Reader<'_>, what: &'static str) -> Result<Quaternion, DecodeError> {
+            Ok(Quaternion { x: r.f64(what)?, y: r.f64(what)?, z: r.f64(what)?, w: r.f64(what)? })
+        }
+    }
+
+    /// `sensor_msgs/Imu`. Covariances are row-major; a first element of -1 means "not
+    /// provided", all zeros "unknown" (the message's own comments).
+    #[derive(Debug, Clone, PartialEq)]
+    pub struct Imu<'a> {
+        pub header: Header<'a>,
+        pub orientation: Quaternion,
+        pub orientation_covariance: [f64; 9],
+        pub angular_velocity: Vector3,
+        pub angular_velocity_covariance: [f64; 9],
+        pub linear_acceleration: Vector3,
+        pub linear_acceleration_covariance: [f64; 9],
+    }
+    ros1_type!(Imu<'_>, "sensor_msgs/Imu", "6a62c6daae103f4ff57a132d6f95cec2");
+
+    impl<'a> Imu<'a> {
+        pub fn decode(b: &'a [u8]) -> Result<Imu<'a>, DecodeError> {
+            Reader::whole(b, |r| {
+                Ok(Imu {
+                    header: Header::read(r)?,
+                    orientation: Quaternion::read(r, "orientation")?,
+                    orientation_covariance: r.f64_fixed("orientation_covariance")?,
+                    angular_velocity: Vector3::read(r, "angular_velocity")?,
+                    angular_velocity_covariance: r.f64_fixed("angular_velocity_covariance")?,
+                    linear_acceleration: Vector3::read(r, "linear_acceleration")?,
+                    linear_acceleration_covariance: r.f64_fixed("linear_acceleration_covariance")?,
+                })
+            })
+        }
+    }
+
+    /// `sensor_msgs/NavSatFix` (its `NavSatStatus` inline: `status`, `service`).
+    #[derive(Debug, Clone, PartialEq)]
+    pub struct NavSatFix<'a> {
+        pub header: Header<'a>,
+        /// -1 no fix, 0 fix, 1 SBAS, 2 GBAS (RTK).
+        pub status: i8,
+        pub service: u16,
+        pub latitude: f64,
+        pub longitude: f64,
+        pub altitude: f64,
+        pub position_covariance: [f64; 9],
+        /// 0 unknown, 1 approximated, 2 diagonal known, 3 known.
+        pub position_covariance_type: u8,
+    }
+    ros1_type!(NavSatFix<'_>, "sensor_msgs/NavSatFix", "2d3a8cd499b9b4a0249fb98fd05cfa48");
+
+    impl<'a> NavSatFix<'a> {
+        pub fn decode(b: &'a [u8]) -> Result<NavSatFix<'a>, DecodeError> {
+            Reader::whole(b, |r| {
+                Ok(NavSatFix {
+                    header: Header::read(r)?,
+                    status: r.u8("status.status")? as i8,
+                    service: r.u16("status.service")?,
+                    latitude: r.f64("latitude")?,
+                    longitude: r.f64("longitude")?,
+                    altitude: r.f64("altitude")?,
+                    position_covariance: r.f64_fixed("position_covariance")?,
+                    position_covariance_type: r.u8("position_covariance_type")?,
+                })
+            })
+        }
+    }
+
+    /// `nav_msgs/Odometry`: the pose of `child_frame_id` in `header.frame_id`, the twist in
+    /// `child_frame_id`; covariances row-major 6x6 over (x, y, z, rot x, rot y, rot z).
+    #[derive(Debug, Clone, PartialEq)]
+    pub struct Odometry<'a> {
+        pub header: Header<'a>,
+        pub child_frame_id: &'a str,
+        pub position: Vector3,
+        pub orientation: Quaternion,
+        pub pose_covariance: [f64; 36],
+        pub twist: Twist,
+        pub twist_covariance: [f64; 36],
+    }
+    ros1_type!(Odometry<'_>, "nav_msgs/Odometry", "cd5e73d190d741a2f92e81eda573aca7");
+
+    impl<'a> Odometry<'a> {
+        pub fn decode(b: &'a [u8]) -> Result<Odometry<'a>, DecodeError> {
+            Reader::whole(b, |r| {
+                Ok(Odometry {
+                    header: Header::read(r)?,
+                    child_frame_id: r.string("child_frame_id")?,
+                    position: Vector3::read(r, "pose.position")?,
+                    orientation: Quaternion::read(r, "pose.orientation")?,
+                    pose_covariance: r.f64_fixed("pose.covariance")?,
+                    twist: Twist { linear: Vector3::read(r, "twist.linear")?, angular: Vector3::read(r, "twist.angular")? },
+                    twist_covariance: r.f64_fixed("twist.covariance")?,
+                })
+            })
+        }
+    }
+
+    /// `geometry_msgs/TransformStamped`: the pose of `child_frame_id` in `header.frame_id`.
+    #[derive(Debug, Clone, PartialEq)]
+    pub struct TransformStamped<'a> {
+        pub header: Header<'a>,
+        pub child_frame_id: &'a str,
+        pub transform: Transform,
+    }
+
+    /// `tf2_msgs/TFMessage` (`/tf_static`, `/tf`); ROS 1's older `tf/tfMessage` has the same
+    /// definition and MD5.
+    #[derive(Debug, Clone, PartialEq)]
+    pub struct TfMessage<'a> {
+        pub transforms: Vec<TransformStamped<'a>>,
+    }
+    ros1_type!(TfMessage<'_>, "tf2_msgs/TFMessage", "94810edda583a504dfda3829e70d7eec");
+
+    impl<'a> TfMessage<'a> {
+        /// The older name of the same definition.
+        pub const TF_DATATYPE: &'static str = "tf/tfMessage";
+
+        pub fn decode(b: &'a [u8]) -> Result<TfMessage<'a>, DecodeError> {
+            Reader::whole(b, |r| {
+                // Each element is at least a header and a transform: the count is checked
+                // against the bytes left before anything is allocated.
+                let n = r.count(4 + 8 + 4 + 4 + 56, "transforms")?;
+                let mut transforms = Vec::with_capacity(n);
+                for _ in 0..n {
+                    let header = Header::read(r)?;
+                    let child_frame_id = r.string("child_frame_id")?;
+                    let translation = Vector3::read(r, "transform.translation")?;
+                    let rotation = Quaternion::read(r, "transform.rotation")?;
+                    transforms.push(TransformStamped { header, child_frame_id, transform: Transform { translation, rotation } });
+                }
+                Ok(TfMessage { transforms })
+            })
+        }
+    }
+
     /// A `std_msgs` message of one `data` field.
     macro_rules! data_msg {
         ($doc:literal, $t:ident, $name:literal, $md5:literal, $out:ty, $read:ident) => {
@@ -391,6 +528,56 @@ mod tests {
         // A length that cannot fit is refused before anything is allocated for it.
         let huge = u32::MAX.to_le_bytes();
         assert!(matches!(Reader::new(&huge).f64_seq("D"), Err(DecodeError::Array { n: u32::MAX, size: 8, .. })));
+    }
+
+    fn f64s(v: &[f64]) -> Vec<u8> {
+        v.iter().flat_map(|x| x.to_le_bytes()).collect()
+    }
+
+    fn header(seq: u32, frame: &str) -> Vec<u8> {
+        [seq.to_le_bytes().to_vec(), 7u32.to_le_bytes().to_vec(), 500u32.to_le_bytes().to_vec(), string(frame)].concat()
+    }
+
+    /// Every standard message the importer reads: decoded field for field, and every cut of
+    /// it an error (never a panic, never a short value).
+    #[test]
+    fn imu_fix_odometry_and_tf_decode_and_every_cut_is_an_error() {
+        let cov9: Vec<f64> = (0..9).map(|i| i as f64 * 0.1).collect();
+        let imu = [header(3, "imu_link"), f64s(&[0.0, 0.0, 0.0, 1.0]), f64s(&cov9), f64s(&[0.1, 0.2, 0.3]), f64s(&cov9), f64s(&[0.0, 9.8, 0.0]), f64s(&cov9)].concat();
+        let d = Imu::decode(&imu).unwrap();
+        assert_eq!((d.header.seq, d.header.stamp, d.header.frame_id, d.orientation.w, d.angular_velocity.z, d.linear_acceleration.y), (3, Time { sec: 7, nsec: 500 }, "imu_link", 1.0, 0.3, 9.8));
+        assert_eq!(d.linear_acceleration_covariance[8], 0.8);
+        let mut fix = header(4, "gps");
+        fix.push(-1i8 as u8);
+        fix.extend_from_slice(&1u16.to_le_bytes());
+        fix.extend(f64s(&[42.3, -71.1, 7.3]));
+        fix.extend(f64s(&cov9));
+        fix.push(2);
+        let f = NavSatFix::decode(&fix).unwrap();
+        assert_eq!((f.status, f.service, f.latitude, f.longitude, f.altitude, f.position_covariance_type), (-1, 1, 42.3, -71.1, 7.3, 2));
+        let cov36: Vec<f64> = (0..36).map(|i| i as f64).collect();
+        let odom = [header(5, "odom"), string("base_link"), f64s(&[1.0, 2.0, 0.0, 0.0, 0.0, 0.0, 1.0]), f64s(&cov36), f64s(&[0.5, 0.0, 0.0, 0.0, 0.0, 0.1]), f64s(&cov36)].concat();
+        let o = Odometry::decode(&odom).unwrap();
+        assert_eq!((o.child_frame_id, o.position.y, o.orientation.w, o.pose_covariance[35], o.twist.linear.x, o.twist.angular.z), ("base_link", 2.0, 1.0, 35.0, 0.5, 0.1));
+        let tf = [2u32.to_le_bytes().to_vec(), header(0, "base_link"), string("imu_link"), f64s(&[0.1, 0.0, 0.2, 0.0, 0.0, 0.0, 1.0]), header(0, "base_link"), string("gps"), f64s(&[0.0, 0.0, 0.8, 0.0, 0.0, 0.0, 1.0])].concat();
+        let t = TfMessage::decode(&tf).unwrap();
+        assert_eq!(t.transforms.iter().map(|x| (x.child_frame_id, x.transform.translation.z)).collect::<Vec<_>>(), [("imu_link", 0.2), ("gps", 0.8)]);
+        for cut in 0..imu.len() {
+            assert!(Imu::decode(&imu[..cut]).is_err(), "imu cut at {cut}");
+        }
+        for cut in 0..fix.len() {
+            assert!(NavSatFix::decode(&fix[..cut]).is_err(), "fix cut at {cut}");
+        }
+        for cut in 0..odom.len() {
+            assert!(Odometry::decode(&odom[..cut]).is_err(), "odometry cut at {cut}");
+        }
+        for cut in 0..tf.len() {
+            assert!(TfMessage::decode(&tf[..cut]).is_err(), "tf cut at {cut}");
+        }
+        // A transform count beyond what the bytes hold is refused before allocating.
+        let mut huge = tf.clone();
+        huge[..4].copy_from_slice(&u32::MAX.to_le_bytes());
+        assert!(matches!(TfMessage::decode(&huge), Err(DecodeError::Array { what: "transforms", .. })));
     }
 
     #[test]

@@ -148,6 +148,33 @@ pub fn nav_sat_fix(data: &[u8]) -> Result<NavSatFixMsg, CdrError> {
     })
 }
 
+/// One transform of a `tf2_msgs/TFMessage`: the pose of `child` in `parent`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TransformMsg {
+    pub stamp_ns: i64,
+    pub parent: String,
+    pub child: String,
+    pub translation: Vec3,
+    pub rotation: Quat,
+}
+
+/// A `tf2_msgs/TFMessage` (`/tf_static`, `/tf`). The transform count is checked against the
+/// bytes left before anything is allocated (each takes at least 72 bytes).
+pub fn tf_message(data: &[u8]) -> Result<Vec<TransformMsg>, CdrError> {
+    let mut r = CdrReader::new(data)?;
+    let n = r.u32()? as usize;
+    if n > data.len() / 72 {
+        return Err(CdrError::Truncated { at: 4, what: "transforms" });
+    }
+    let mut out = Vec::with_capacity(n);
+    for _ in 0..n {
+        let h = header(&mut r)?;
+        let child = r.string()?.to_string();
+        out.push(TransformMsg { stamp_ns: h.stamp_ns, parent: h.frame_id.to_string(), child, translation: vec3(&mut r)?, rotation: quat(&mut r)? });
+    }
+    Ok(out)
+}
+
 /// The bytes of a `std_msgs/UInt8MultiArray` (layout ignored).
 pub fn uint8_multi_array(data: &[u8]) -> Result<&[u8], CdrError> {
     let mut r = CdrReader::new(data)?;
@@ -211,6 +238,27 @@ pub fn diagnostic_status(data: &[u8]) -> Result<DiagnosticStatusMsg, CdrError> {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn a_tf_message_decodes_as_written_and_a_count_beyond_the_bytes_is_refused() {
+        use crate::geom::Pose;
+        use crate::session::ros2::encode::{tf_message as encode_tf, StaticTransform};
+        let t = [
+            StaticTransform { parent: "base_link".into(), child: "imu_link".into(), pose: Pose::new(Vec3::new(0.1, 0.0, 0.2), Quat::from_euler(0.0, 0.0, 1.0)) },
+            StaticTransform { parent: "base_link".into(), child: "gps".into(), pose: Pose::new(Vec3::new(0.0, 0.0, 0.8), Quat::IDENTITY) },
+        ];
+        let b = encode_tf(Vec::new(), 5, &t);
+        let d = super::tf_message(&b).unwrap();
+        assert_eq!(d.len(), 2);
+        assert_eq!((d[0].parent.as_str(), d[0].child.as_str(), d[0].translation, d[0].stamp_ns), ("base_link", "imu_link", Vec3::new(0.1, 0.0, 0.2), 5));
+        assert!((d[0].rotation.dot(t[0].pose.rotation) - 1.0).abs() < 1e-12);
+        let mut huge = b.clone();
+        huge[4..8].copy_from_slice(&u32::MAX.to_le_bytes());
+        assert!(super::tf_message(&huge).is_err());
+        for cut in 4..b.len() {
+            assert!(super::tf_message(&b[..cut]).is_err(), "cut at {cut}");
+        }
+    }
+
     use super::*;
     use crate::sample::*;
     use crate::session::ros2::encode;

@@ -3,7 +3,7 @@
 
 use super::cdr::CdrWriter;
 use crate::geom::{Pose, Quat, Vec3};
-use crate::sample::{CarrierSolution, DiagnosticStatus, FixType, GnssFix, Image, Imu, MagneticField, Odometry, Payload, TwistWithCovariance};
+use crate::sample::{CarrierSolution, DiagnosticStatus, FixType, GnssFix, Image, Imu, MagneticField, NavSatFix, Odometry, Payload, TwistWithCovariance};
 use crate::sample::Intrinsics;
 
 /// ROS 2 type (`pkg/msg/Type`) of the message a payload becomes.
@@ -13,7 +13,7 @@ pub fn ros_type(payload: &Payload) -> &'static str {
         Payload::Imu(_) => "sensor_msgs/msg/Imu",
         Payload::MagneticField(_) => "sensor_msgs/msg/MagneticField",
         Payload::Odometry(_) => "nav_msgs/msg/Odometry",
-        Payload::Fix(_) => "sensor_msgs/msg/NavSatFix",
+        Payload::Fix(_) | Payload::NavSatFix(_) => "sensor_msgs/msg/NavSatFix",
         Payload::CameraInfo(_) => "sensor_msgs/msg/CameraInfo",
         Payload::Raw(_) => RAW_BYTES_TYPE,
         Payload::Twist(_) => "geometry_msgs/msg/TwistWithCovarianceStamped",
@@ -55,6 +55,7 @@ pub fn encode_payload(buf: Vec<u8>, stamp_ns: i64, frame_id: &str, payload: &Pay
         Payload::MagneticField(m) => mag(&mut w, stamp_ns, frame_id, m),
         Payload::Odometry(o) => odometry(&mut w, stamp_ns, frame_id, o),
         Payload::Fix(f) => nav_sat_fix(&mut w, stamp_ns, frame_id, f),
+        Payload::NavSatFix(f) => nav_sat_fix_as_recorded(&mut w, stamp_ns, frame_id, f),
         Payload::Raw(bytes) => uint8_multi_array(&mut w, bytes),
         Payload::CameraInfo(k) => camera_info(&mut w, stamp_ns, frame_id, k),
         Payload::Twist(t) => twist_with_covariance(&mut w, stamp_ns, frame_id, t),
@@ -152,6 +153,17 @@ fn nav_sat_fix(w: &mut CdrWriter, stamp_ns: i64, frame_id: &str, f: &GnssFix) {
     w.f64(f.height_m);
     w.f64s(&f.position_cov_enu);
     w.u8(COVARIANCE_TYPE_KNOWN);
+}
+
+fn nav_sat_fix_as_recorded(w: &mut CdrWriter, stamp_ns: i64, frame_id: &str, f: &NavSatFix) {
+    header(w, stamp_ns, frame_id);
+    w.i8(f.status);
+    w.u16(f.service);
+    w.f64(f.latitude);
+    w.f64(f.longitude);
+    w.f64(f.altitude);
+    w.f64s(&f.position_covariance);
+    w.u8(f.position_covariance_type);
 }
 
 fn twist_with_covariance(w: &mut CdrWriter, stamp_ns: i64, frame_id: &str, t: &TwistWithCovariance) {
