@@ -161,7 +161,8 @@ fn damaged_bags_missing_topics_and_bags_without_these_messages_are_named_errors(
 }
 
 /// A bag written by an independent writer (Python `rosbags`) with a `/tf_static` from the
-/// vehicle to its IMU and antenna: the mounts come from it, not from the estimate.
+/// vehicle to its IMU and antenna: the mounts come from it, not from the estimate; a damaged
+/// message is left out and counted, the rest imported.
 #[test]
 fn mounts_come_from_tf_static_when_the_bag_has_it() {
     let Some(python) = common::python_with("rosbags") else { return };
@@ -180,4 +181,8 @@ fn mounts_come_from_tf_static_when_the_bag_has_it() {
     assert!(manifest.contains("kind = \"ros-odom\"") && manifest.contains("kind = \"ros-imu\""), "{manifest}");
     // /tf_static is read for the mounts, not listed as left out.
     assert!(import["left_out"].as_array().unwrap().is_empty(), "{}", import["left_out"]);
+    // The one damaged IMU message is left out and counted; the 200 others are imported.
+    assert_eq!(import["undecodable"]["/imu"]["messages"], 1, "{}", import["undecodable"]);
+    assert!(import["undecodable"]["/imu"]["first"].as_str().unwrap().contains("header.seq") && import["undecodable"]["/imu"]["first"].as_str().unwrap().contains("3"), "{}", import["undecodable"]);
+    assert_eq!(import["imported"]["imu"]["messages"], 200);
 }

@@ -33,6 +33,9 @@ pub(crate) fn import_rosbag(bags: &[PathBuf], out: &Path, name: &str, choice: se
     for l in &r.left_out {
         println!("left out: {l}");
     }
+    for (topic, u) in &r.undecodable {
+        println!("undecodable, left out: {topic}: {} messages (first {})", u.messages, u.first);
+    }
     println!("session: {}", r.session_dir.display());
     Ok(ExitCode::SUCCESS)
 }

@@ -44,15 +44,6 @@ pub enum RosImportError {
         #[source]
         source: sensorbox_rosbag1::BagError,
     },
-    #[error("{}: topic {topic} ({datatype}), message at {time_s:.3} s: {source}", .path.display())]
-    Decode {
-        path: PathBuf,
-        topic: String,
-        datatype: String,
-        time_s: f64,
-        #[source]
-        source: Box<dyn std::error::Error + Send + Sync>,
-    },
     #[error("{}: {source}", .path.display())]
     Io {
         path: PathBuf,
@@ -116,6 +107,14 @@ pub struct ImportReport {
     pub left_out: Vec<String>,
     /// How each mount was found.
     pub mounts: BTreeMap<String, MountReport>,
+    /// Per topic: messages that did not decode (left out), with the first error.
+    pub undecodable: BTreeMap<String, Undecodable>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Undecodable {
+    pub messages: u64,
+    pub first: String,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -421,6 +420,7 @@ pub fn import_rosbags(bags: &[PathBuf], out_root: &Path, name: &str, choice: &To
     let mut imported = BTreeMap::new();
     let mut left_out = Vec::new();
     let mut statics: Vec<(String, String, Pose)> = Vec::new();
+    let mut undecodable: BTreeMap<String, Undecodable> = BTreeMap::new();
     for path in bags {
         let rec = read_recording(path)?;
         let topics_in = &rec.topics;
@@ -462,16 +462,30 @@ pub fn import_rosbags(bags: &[PathBuf], out_root: &Path, name: &str, choice: &To
             }
         }
         let mut counts: BTreeMap<&str, u32> = BTreeMap::new();
+        // A message that does not decode is left out and counted, with the first error: one
+        // damaged message does not cost the rest of a recording.
+        let mut note_undecodable = |topic: &str, receive_ns: u64, e: Box<dyn std::error::Error + Send + Sync>| {
+            let u = undecodable.entry(topic.to_string()).or_insert_with(|| Undecodable { messages: 0, first: format!("at {:.3} s: {e}", receive_ns as f64 * 1e-9) });
+            u.messages += 1;
+        };
         for m in &rec.messages {
-            let derr = |source| RosImportError::Decode { path: path.clone(), topic: m.topic.to_string(), datatype: topics_in.get(&*m.topic).map(|x| x.0.clone()).unwrap_or_default(), time_s: m.receive_ns as f64 * 1e-9, source };
             if &*m.topic == topics::TF_STATIC {
-                statics.extend(decode_tf(rec.encoding, &m.data).map_err(derr)?);
+                match decode_tf(rec.encoding, &m.data) {
+                    Ok(t) => statics.extend(t),
+                    Err(e) => note_undecodable(&m.topic, m.receive_ns, e),
+                }
                 continue;
             }
             let Some(&role) = wanted.get(&*m.topic) else { continue };
             let count = counts.entry(role).or_default();
-            let (seq, stamp_ns, frame_id, payload) = decode_message(rec.encoding, role, &m.data, *count).map_err(derr)?;
             *count += 1;
+            let (seq, stamp_ns, frame_id, payload) = match decode_message(rec.encoding, role, &m.data, *count - 1) {
+                Ok(d) => d,
+                Err(e) => {
+                    note_undecodable(&m.topic, m.receive_ns, e);
+                    continue;
+                }
+            };
             let frame_id = strip_slash(&frame_id).to_string();
             let entry = imported.get_mut(role).expect("a wanted role is imported");
             if entry.frame_id.is_empty() {
@@ -561,7 +575,10 @@ pub fn import_rosbags(bags: &[PathBuf], out_root: &Path, name: &str, choice: &To
         OfflineError::Writer(e) => RosImportError::Writer(e),
         OfflineError::Recording(e) => RosImportError::Recording(e),
     })?;
-    let report = ImportReport { session_dir: session_dir.clone(), bags: bags.iter().map(|p| p.display().to_string()).collect(), imported, left_out, mounts };
+    for (topic, u) in &undecodable {
+        tracing::warn!(topic = %topic, messages = u.messages, first = %u.first, "messages that did not decode were left out (import.json `undecodable`)");
+    }
+    let report = ImportReport { session_dir: session_dir.clone(), bags: bags.iter().map(|p| p.display().to_string()).collect(), imported, left_out, mounts, undecodable };
     let json = serde_json::to_string_pretty(&report).unwrap_or_default();
     std::fs::write(session_dir.join("import.json"), json).map_err(|source| RosImportError::Report { path: session_dir.join("import.json"), source })?;
     Ok(report)
@@ -571,12 +588,34 @@ fn strip_slash(frame: &str) -> &str {
     frame.strip_prefix('/').unwrap_or(frame)
 }
 
-/// `child`'s pose in `parent` from the static transforms, when one links them directly.
+/// `child`'s pose in `parent` from the static transforms: through any chain of them (a robot's
+/// tree is `base_link -> sensor_mount -> imu_link`), walked either way (an edge read backwards
+/// is its inverse). The latest transform of an edge given twice wins.
 fn static_pose(statics: &[(String, String, Pose)], parent: &str, child: &str) -> Option<Pose> {
-    if parent == child {
-        return Some(Pose::IDENTITY);
+    // Breadth first from `parent`: each frame reached with its pose in `parent`.
+    let mut reached: BTreeMap<&str, Pose> = BTreeMap::new();
+    reached.insert(parent, Pose::IDENTITY);
+    let mut frontier = vec![parent];
+    while let Some(f) = frontier.pop() {
+        if f == child {
+            return reached.get(child).copied();
+        }
+        let at = reached[f];
+        for (p, c, pose) in statics.iter().rev() {
+            let (next, step) = if p == f {
+                (c.as_str(), *pose)
+            } else if c == f {
+                (p.as_str(), pose.inverse())
+            } else {
+                continue;
+            };
+            if !reached.contains_key(next) {
+                reached.insert(next, at.compose(&step));
+                frontier.insert(0, next);
+            }
+        }
     }
-    statics.iter().rev().find(|(p, c, _)| p == parent && c == child).map(|(_, _, pose)| *pose)
+    None
 }
 
 fn mount_report(source: &str, p: Pose, detail: String) -> MountReport {
@@ -744,11 +783,17 @@ mod tests {
     }
 
     #[test]
-    fn static_transforms_give_a_mount_only_when_they_link_the_frames() {
+    fn static_transforms_give_a_mount_through_a_chain_either_way_and_none_when_unlinked() {
         let p = Pose::new(Vec3::new(0.1, 0.0, 0.3), Quat::from_euler(0.0, 0.0, 1.0));
-        let statics = vec![("base_link".to_string(), "imu_link".to_string(), p)];
+        let q = Pose::new(Vec3::new(0.0, 0.2, 0.0), Quat::from_euler(0.3, 0.0, 0.0));
+        let e = |a: &str, b: &str, p: Pose| (a.to_string(), b.to_string(), p);
+        let statics = vec![e("base_link", "imu_link", p), e("base_link", "mast", q), e("gps", "mast", p)];
         assert_eq!(static_pose(&statics, "base_link", "imu_link"), Some(p));
-        assert_eq!(static_pose(&statics, "base_link", "gps"), None);
         assert_eq!(static_pose(&statics, "base_link", "base_link"), Some(Pose::IDENTITY));
+        assert_eq!(static_pose(&statics, "base_link", "camera"), None);
+        // base_link -> mast, then gps -> mast read backwards.
+        let g = static_pose(&statics, "base_link", "gps").unwrap();
+        let want = q.compose(&p.inverse());
+        assert!((g.translation - want.translation).norm() < 1e-12 && (g.rotation.dot(want.rotation).abs() - 1.0).abs() < 1e-12, "{g:?}");
     }
 }

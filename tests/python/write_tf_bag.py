@@ -1,5 +1,6 @@
 """A small ROS 1 bag written by an independent writer (rosbags) for tests/import_rosbag.rs:
-a /tf_static from base_link to imu_link and gps, 10 s of a still IMU, fixes and odometry."""
+a /tf_static from base_link to imu_link and gps, 10 s of a still IMU (one message damaged),
+fixes and odometry."""
 import sys, math
 import numpy as np
 from rosbags.rosbag1 import Writer
@@ -28,6 +29,9 @@ with Writer(sys.argv[1]) as w:
         cov9 = np.zeros(9)
         m = T['sensor_msgs/msg/Imu'](header=hdr(t, 'imu_link', k), orientation=q(0.0, 0.0, s, s), orientation_covariance=np.diag([0.001] * 3).ravel(), angular_velocity=v(0.0, 0.0, 0.0), angular_velocity_covariance=cov9, linear_acceleration=v(0.0, 0.0, 9.81), linear_acceleration_covariance=cov9)
         w.write(imu, int(t * 1e9), ts.serialize_ros1(m, 'sensor_msgs/msg/Imu'))
+        if k == 100:
+            # One damaged message: too short for its type.
+            w.write(imu, int(t * 1e9) + 1, b'\x01\x02\x03')
         if k % 5 == 0:
             st_ = T['sensor_msgs/msg/NavSatStatus'](status=0, service=1)
             f = T['sensor_msgs/msg/NavSatFix'](header=hdr(t, 'gps', k), status=st_, latitude=45.0, longitude=7.0, altitude=300.0, position_covariance=np.diag([1.0, 1.0, 4.0]).ravel(), position_covariance_type=2)
