@@ -196,6 +196,14 @@ enum Command {
         /// The nav_msgs/Odometry topic (relative odometry: wheel or visual).
         #[arg(long)]
         odom: Option<String>,
+        /// The vehicle frame that becomes `sb` (default: the odometry's child frame, else
+        /// base_link).
+        #[arg(long)]
+        base_frame: Option<String>,
+        /// A mount by hand, winning over the recording's transforms and the estimate:
+        /// ROLE=X,Y,Z,ROLL,PITCH,YAW (role imu, gnss or odom; metres, degrees; repeatable).
+        #[arg(long = "mount", value_parser = sensorbox::session::import_ros::parse_mount)]
+        mounts: Vec<(String, sensorbox::geom::Pose)>,
     },
     /// The multi-view map of a session: depth of every camera in `w`, coloured, voxel-merged;
     /// PLY, LAS, optional PCD and top-view renders (RGB, GRVI, elevation). See docs/mapping.md.
@@ -393,7 +401,10 @@ fn run(cli: Cli) -> Result<ExitCode> {
             export_cmd(&session, out, &formats, streams, &sync, frame, trajectory, png, threads, json)
         }
         Command::ImportBag { bags, out, name, config } => import_bag(&bags, &out, &name, config.as_deref()),
-        Command::ImportRosbag { bags, out, name, imu, fix, odom } => import_rosbag(&bags, &out, &name, sensorbox::session::import_ros::TopicChoice { imu, fix, odometry: odom }),
+        Command::ImportRosbag { bags, out, name, imu, fix, odom, base_frame, mounts } => {
+            use sensorbox::session::import_ros::{ImportOptions, TopicChoice};
+            import_rosbag(&bags, &out, &name, ImportOptions { topics: TopicChoice { imu, fix, odometry: odom }, base_frame, mounts: mounts.into_iter().collect() })
+        }
         Command::Map(args) => map_cmd(&args),
         Command::Mesh(args) => mesh_cmd(&args),
         Command::Batch { command } => batch_cmd(command),

@@ -11,7 +11,7 @@ use std::process::Command;
 use common::{bin, run_ok, session_path};
 use serde_json::Value;
 
-fn import(bag: &Path, out: &Path, extra: &[&str]) -> PathBuf {
+fn import_to(bag: &Path, out: &Path, extra: &[&str]) -> PathBuf {
     session_path(&run_ok(bin().arg("import-rosbag").arg(bag).arg("--out").arg(out).args(extra)))
 }
 
@@ -30,7 +30,7 @@ fn agreement<'a>(r: &'a Value, source: &str) -> &'a Value {
 fn the_husky_recording_imports_with_no_options_and_fuses_within_two_metres_of_its_fixes() {
     let Some(bag) = sensorbox_test_support::test_data("real/rosbag1/robot_localization/test1.bag") else { return };
     let tmp = tempfile::tempdir().unwrap();
-    let session = import(&bag, tmp.path(), &[]);
+    let session = import_to(&bag, tmp.path(), &[]);
     let import: Value = serde_json::from_str(&std::fs::read_to_string(session.join("import.json")).unwrap()).unwrap();
     let topic = |role: &str| (import["imported"][role]["bag_topic"].as_str().unwrap().to_string(), import["imported"][role]["messages"].as_u64().unwrap());
     assert_eq!(topic("imu"), ("/imu/data".into(), 11865));
@@ -71,12 +71,12 @@ fn the_husky_recording_as_ros2_mcap_and_db3_imports_and_fuses_as_the_ros1_bag_do
     let Some(python) = common::python_with("rosbags.convert") else { return };
     let convert = python.with_file_name("rosbags-convert");
     let tmp = tempfile::tempdir().unwrap();
-    let ros1 = fuse(&import(&bag, &tmp.path().join("ros1"), &[]));
+    let ros1 = fuse(&import_to(&bag, &tmp.path().join("ros1"), &[]));
     for storage in ["mcap", "sqlite3"] {
         let dst = tmp.path().join(format!("husky-{storage}"));
         let st = Command::new(&convert).arg("--src").arg(&bag).arg("--dst").arg(&dst).args(["--dst-storage", storage]).status().unwrap();
         assert!(st.success(), "rosbags-convert to {storage}");
-        let session = import(&dst, &tmp.path().join(storage), &[]);
+        let session = import_to(&dst, &tmp.path().join(storage), &[]);
         if storage == "mcap" {
             // Cut short, the MCAP file is refused, saying what was lost, not imported in part.
             let file = std::fs::read_dir(&dst).unwrap().map(|e| e.unwrap().path()).find(|p| p.extension().is_some_and(|x| x == "mcap")).unwrap();
@@ -106,7 +106,7 @@ fn the_husky_recording_as_ros2_mcap_and_db3_imports_and_fuses_as_the_ros1_bag_do
 fn the_mti_g_recording_fuses_from_imu_and_gnss_alone() {
     let Some(bag) = sensorbox_test_support::test_data("real/rosbag1/plotjuggler/tilt_laser.bag") else { return };
     let tmp = tempfile::tempdir().unwrap();
-    let session = import(&bag, tmp.path(), &[]);
+    let session = import_to(&bag, tmp.path(), &[]);
     let r = fuse(&session);
     assert_eq!(r["streams"]["gnss_fix"]["assumed"]["covariance unknown: fix_sigma_unknown_h/_v"], 356);
     assert_eq!(r["streams"]["imu"]["assumed"]["orientation covariance unknown: orientation not fused"], 356);
@@ -160,23 +160,32 @@ fn damaged_bags_missing_topics_and_bags_without_these_messages_are_named_errors(
     assert!(!out.exists() || std::fs::read_dir(&out).unwrap().next().is_none());
 }
 
-/// A bag written by an independent writer (Python `rosbags`) with a `/tf_static` from the
-/// vehicle to its IMU and antenna: the mounts come from it, not from the estimate; a damaged
-/// message is left out and counted, the rest imported.
+/// A bag written by an independent writer (Python `rosbags`) with the IMU's mount on
+/// `/tf_static` through a chain and the antenna's on a constant `/tf` edge: the mounts come from
+/// them, not from the estimate, and a `--mount` wins over both; a damaged message is left out
+/// and counted, the rest imported.
 #[test]
-fn mounts_come_from_tf_static_when_the_bag_has_it() {
+fn mounts_come_from_the_recordings_transforms_or_from_options() {
     let Some(python) = common::python_with("rosbags") else { return };
     let tmp = tempfile::tempdir().unwrap();
     let bag = tmp.path().join("tf.bag");
     let st = Command::new(&python).arg("tests/python/write_tf_bag.py").arg(&bag).status().unwrap();
     assert!(st.success(), "the rosbags writer failed");
-    let session = import(&bag, tmp.path(), &[]);
+    let session = import_to(&bag, tmp.path(), &[]);
     let import: Value = serde_json::from_str(&std::fs::read_to_string(session.join("import.json")).unwrap()).unwrap();
     let m = &import["mounts"];
     assert_eq!(m["imu"]["source"], "tf_static", "{m}");
     assert!((m["imu"]["yaw_deg"].as_f64().unwrap() - 90.0).abs() < 1e-6 && m["imu"]["translation_m"][0].as_f64().unwrap() == 0.2, "{m}");
-    assert_eq!(m["gnss"]["source"], "tf_static");
+    assert_eq!(m["imu"]["translation_m"][2].as_f64().unwrap(), 0.1, "through base_link -> mast -> imu_link: {m}");
+    assert_eq!(m["gnss"]["source"], "tf", "a constant /tf edge: {m}");
     assert_eq!(m["gnss"]["translation_m"][2].as_f64().unwrap(), 0.8);
+    // A mount by hand wins over the recording's.
+    let session = import_to(&bag, &tmp.path().join("given"), &["--mount", "gnss=0,0,1.5,0,0,0"]);
+    let given: Value = serde_json::from_str(&std::fs::read_to_string(session.join("import.json")).unwrap()).unwrap();
+    assert_eq!(given["mounts"]["gnss"]["source"], "option");
+    assert_eq!(given["mounts"]["gnss"]["translation_m"][2].as_f64().unwrap(), 1.5);
+    let out = bin().arg("import-rosbag").arg(&bag).arg("--out").arg(tmp.path()).args(["--mount", "gnss=0,0,1.5"]).output().unwrap();
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("six numbers"), "{}", String::from_utf8_lossy(&out.stderr));
     let manifest = std::fs::read_to_string(session.join("session.toml")).unwrap();
     assert!(manifest.contains("kind = \"ros-odom\"") && manifest.contains("kind = \"ros-imu\""), "{manifest}");
     // /tf_static is read for the mounts, not listed as left out.

@@ -21,8 +21,8 @@ pub(crate) fn import_bag(bags: &[PathBuf], out: &Path, name: &str, config: Optio
     Ok(ExitCode::SUCCESS)
 }
 
-pub(crate) fn import_rosbag(bags: &[PathBuf], out: &Path, name: &str, choice: sensorbox::session::import_ros::TopicChoice) -> Result<ExitCode> {
-    let r = sensorbox::session::import_ros::import_rosbags(bags, out, name, &choice)?;
+pub(crate) fn import_rosbag(bags: &[PathBuf], out: &Path, name: &str, opts: sensorbox::session::import_ros::ImportOptions) -> Result<ExitCode> {
+    let r = sensorbox::session::import_ros::import_rosbags(bags, out, name, &opts)?;
     for (role, t) in &r.imported {
         let others = if t.other_candidates.is_empty() { String::new() } else { format!(" (also of that type: {})", t.other_candidates.join(", ")) };
         println!("{role}: {} ({}, frame {}): {} messages{others}", t.bag_topic, t.datatype, t.frame_id, t.messages);

@@ -8,10 +8,11 @@
 //! odometry, wheel or visual, fused as the T265 is). Stamps are the messages' `header.stamp`,
 //! log times the recording's receive times. Anything else in it is listed as left out.
 //!
-//! Mounts: the box frame `sb` is the odometry's child frame (the vehicle, `base_link`). A
-//! `/tf_static` gives the IMU's and the antenna's pose in it when it links them directly;
-//! otherwise the IMU's rotation is estimated (`estimate_imu_mount`) and the antenna's lever
-//! arm is taken as zero, and the report says which.
+//! Mounts: the box frame `sb` is the vehicle frame (`--base-frame`, else the odometry's child
+//! frame, else `base_link`). A mount given with `--mount` wins; else `/tf_static` gives the
+//! IMU's and the antenna's pose in it through any chain of transforms, else a `/tf` edge that
+//! never moves; otherwise the IMU's rotation is estimated (`estimate_imu_mount`) and the
+//! antenna's lever arm is taken as zero. The report says which, per device.
 //!
 //! The messages of the three types are held in memory between reading and writing (the mounts
 //! need all of them first): about 200 bytes each, so a 400 Hz IMU costs about 300 MB an hour.
@@ -96,6 +97,32 @@ pub struct TopicChoice {
     pub odometry: Option<String>,
 }
 
+/// What the person importing can say that the recording does not.
+#[derive(Debug, Clone, Default)]
+pub struct ImportOptions {
+    pub topics: TopicChoice,
+    /// The vehicle frame that becomes `sb` (default: the odometry's child frame, else
+    /// `base_link` when the transforms name it).
+    pub base_frame: Option<String>,
+    /// Mounts given by hand, by role (`imu`, `gnss`, `odom`): pose of the sensor in `sb`. They
+    /// win over the recording's transforms and over the estimate.
+    pub mounts: BTreeMap<String, Pose>,
+}
+
+/// `ROLE=X,Y,Z,ROLL,PITCH,YAW` (metres, degrees) as a mount option.
+pub fn parse_mount(s: &str) -> Result<(String, Pose), String> {
+    let (role, v) = s.split_once('=').ok_or_else(|| format!("{s:?}: expected ROLE=X,Y,Z,ROLL,PITCH,YAW"))?;
+    if ![ROLE_IMU, ROLE_GNSS, ROLE_ODOM].contains(&role) {
+        return Err(format!("{role:?}: the roles are imu, gnss and odom"));
+    }
+    let n: Vec<f64> = v.split(',').map(|x| x.trim().parse::<f64>().map_err(|e| format!("{x:?} in {s:?}: {e}"))).collect::<Result<_, _>>()?;
+    let [x, y, z, r, p, w] = n[..] else { return Err(format!("{s:?}: six numbers (x, y, z in m; roll, pitch, yaw in deg), got {}", n.len())) };
+    if n.iter().any(|v| !v.is_finite()) {
+        return Err(format!("{s:?}: not a finite number"));
+    }
+    Ok((role.to_string(), Pose::new(Vec3::new(x, y, z), Quat::from_euler(r.to_radians(), p.to_radians(), w.to_radians()))))
+}
+
 /// What the import did, for the person who ran it (printed, and `import.json` in the session).
 #[derive(Debug, Clone, Serialize)]
 pub struct ImportReport {
@@ -129,7 +156,8 @@ pub struct ImportedTopic {
 
 #[derive(Debug, Clone, Serialize)]
 pub struct MountReport {
-    /// `tf_static`, `estimated`, or `assumed` (identity / zero lever arm).
+    /// `option` (`--mount`), `tf_static`, `tf` (a constant `/tf` edge), `estimated` (the IMU's
+    /// rotation), or `assumed` (identity / zero lever arm).
     pub source: String,
     pub roll_deg: f64,
     pub pitch_deg: f64,
@@ -412,7 +440,8 @@ fn decode_tf(enc: Encoding, data: &[u8]) -> Result<Vec<(String, String, Pose)>, 
 
 /// `sensorbox import-rosbag`: `bags` (ROS 1 `.bag`, or ROS 2 MCAP) into a session under
 /// `out_root`.
-pub fn import_rosbags(bags: &[PathBuf], out_root: &Path, name: &str, choice: &TopicChoice) -> Result<ImportReport, RosImportError> {
+pub fn import_rosbags(bags: &[PathBuf], out_root: &Path, name: &str, opts: &ImportOptions) -> Result<ImportReport, RosImportError> {
+    let choice = &opts.topics;
     if bags.is_empty() {
         return Err(RosImportError::NoBags);
     }
@@ -420,6 +449,8 @@ pub fn import_rosbags(bags: &[PathBuf], out_root: &Path, name: &str, choice: &To
     let mut imported = BTreeMap::new();
     let mut left_out = Vec::new();
     let mut statics: Vec<(String, String, Pose)> = Vec::new();
+    // `/tf` edges: (parent, child) -> (first pose, constant so far).
+    let mut tf_edges: BTreeMap<(String, String), (Pose, bool)> = BTreeMap::new();
     let mut undecodable: BTreeMap<String, Undecodable> = BTreeMap::new();
     for path in bags {
         let rec = read_recording(path)?;
@@ -457,7 +488,7 @@ pub fn import_rosbags(bags: &[PathBuf], out_root: &Path, name: &str, choice: &To
             imported.insert(role.to_string(), ImportedTopic { bag_topic: topic.clone(), datatype: datatype.to_string(), frame_id: String::new(), messages: 0, other_candidates: others.clone() });
         }
         for (t, (dt, n)) in topics_in {
-            if !wanted.contains_key(t) && !(t == topics::TF_STATIC && TF_TYPES.contains(&dt.as_str())) {
+            if !wanted.contains_key(t) && !((t == topics::TF_STATIC || t == TF) && TF_TYPES.contains(&dt.as_str())) {
                 left_out.push(format!("{}: {t} ({dt}, {n} messages)", path.display()));
             }
         }
@@ -469,8 +500,14 @@ pub fn import_rosbags(bags: &[PathBuf], out_root: &Path, name: &str, choice: &To
             u.messages += 1;
         };
         for m in &rec.messages {
-            if &*m.topic == topics::TF_STATIC {
+            if &*m.topic == topics::TF_STATIC || &*m.topic == TF {
                 match decode_tf(rec.encoding, &m.data) {
+                    Ok(t) if &*m.topic == TF => {
+                        for (p, c, pose) in t {
+                            let e = tf_edges.entry((p, c)).or_insert((pose, true));
+                            e.1 &= same_pose(&e.0, &pose);
+                        }
+                    }
                     Ok(t) => statics.extend(t),
                     Err(e) => note_undecodable(&m.topic, m.receive_ns, e),
                 }
@@ -500,25 +537,36 @@ pub fn import_rosbags(bags: &[PathBuf], out_root: &Path, name: &str, choice: &To
     }
 
     // Mounts in `sb` = the odometry's child frame.
-    let base = kept.get(ROLE_ODOM).and_then(|v| v.first()).map(|k| match &k.payload {
+    let odom_child = kept.get(ROLE_ODOM).and_then(|v| v.first()).map(|k| match &k.payload {
         Payload::Odometry(o) => o.child_frame_id.to_string(),
         _ => unreachable!("odometry payloads"),
     });
+    // Constant `/tf` edges count as static ones (a driver that publishes its mounts on /tf);
+    // moving ones (a tilting laser) are not mounts.
+    let tf_constant: Vec<(String, String, Pose)> = tf_edges.into_iter().filter(|(_, (_, constant))| *constant).map(|((p, c), (pose, _))| (p, c, pose)).collect();
+    let names_frame = |f: &str| statics.iter().chain(&tf_constant).any(|(p, c, _)| p == f || c == f);
+    let base = opts.base_frame.clone().or(odom_child.clone()).or_else(|| names_frame("base_link").then(|| "base_link".to_string()));
     let mut mounts = BTreeMap::new();
     let mut extrinsics: BTreeMap<&str, Pose> = BTreeMap::new();
     for role in [ROLE_IMU, ROLE_GNSS, ROLE_ODOM] {
         let Some(v) = kept.get(role) else { continue };
         let frame = v[0].frame_id.to_string();
-        let from_tf = base.as_deref().and_then(|b| static_pose(&statics, b, &frame));
-        let (pose, report) = match (role, from_tf) {
-            (ROLE_ODOM, _) => (Pose::IDENTITY, mount_report("assumed", Pose::IDENTITY, "sb is the odometry's child frame".into())),
-            (_, Some(p)) => (p, mount_report("tf_static", p, format!("{} -> {frame} from /tf_static", base.as_deref().unwrap_or("?")))),
-            (ROLE_IMU, None) => {
+        let b = base.as_deref().unwrap_or("?");
+        let given = opts.mounts.get(role).copied();
+        let from_static = base.as_deref().and_then(|b| static_pose(&statics, b, &frame));
+        let from_tf = base.as_deref().and_then(|b| static_pose(&[tf_constant.clone(), statics.clone()].concat(), b, &frame));
+        let is_base = role == ROLE_ODOM && base.as_deref() == odom_child.as_deref();
+        let (pose, report) = match (given, from_static, from_tf) {
+            (Some(p), _, _) => (p, mount_report("option", p, "given with --mount".into())),
+            _ if is_base => (Pose::IDENTITY, mount_report("assumed", Pose::IDENTITY, "sb is the odometry's child frame".into())),
+            (_, Some(p), _) => (p, mount_report("tf_static", p, format!("{b} -> {frame} from /tf_static"))),
+            (_, _, Some(p)) => (p, mount_report("tf", p, format!("{b} -> {frame} from /tf (constant over the recording)"))),
+            _ if role == ROLE_IMU => {
                 let e = estimate_imu_mount(v, kept.get(ROLE_GNSS).map(Vec::as_slice).unwrap_or(&[]), kept.get(ROLE_ODOM).map(Vec::as_slice).unwrap_or(&[]));
                 let p = Pose::new(Vec3::ZERO, e.rotation);
                 (p, mount_report("estimated", p, e.detail))
             }
-            _ => (Pose::IDENTITY, mount_report("assumed", Pose::IDENTITY, "no /tf_static to it: antenna lever arm taken as zero".into())),
+            _ => (Pose::IDENTITY, mount_report("assumed", Pose::IDENTITY, format!("no transform from {b} to {frame}: taken as the identity (an antenna's lever arm as zero)"))),
         };
         extrinsics.insert(role, pose);
         mounts.insert(role.to_string(), report);
@@ -582,6 +630,14 @@ pub fn import_rosbags(bags: &[PathBuf], out_root: &Path, name: &str, choice: &To
     let json = serde_json::to_string_pretty(&report).unwrap_or_default();
     std::fs::write(session_dir.join("import.json"), json).map_err(|source| RosImportError::Report { path: session_dir.join("import.json"), source })?;
     Ok(report)
+}
+
+/// The `/tf` topic (its constant edges give mounts too).
+const TF: &str = "/tf";
+
+/// Equal within 1 mm and about 0.1 degree: a transform that does not move.
+fn same_pose(a: &Pose, b: &Pose) -> bool {
+    (a.translation - b.translation).norm() < 1e-3 && a.rotation.dot(b.rotation).abs() > 1.0 - 1e-6
 }
 
 fn strip_slash(frame: &str) -> &str {

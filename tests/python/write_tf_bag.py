@@ -1,6 +1,7 @@
 """A small ROS 1 bag written by an independent writer (rosbags) for tests/import_rosbag.rs:
-a /tf_static from base_link to imu_link and gps, 10 s of a still IMU (one message damaged),
-fixes and odometry."""
+the IMU's mount on /tf_static through a chain (base_link -> mast -> imu_link), the antenna's
+on /tf (constant) beside a moving laser, 10 s of a still IMU (one message damaged), fixes and
+odometry."""
 import sys, math
 import numpy as np
 from rosbags.rosbag1 import Writer
@@ -22,8 +23,15 @@ with Writer(sys.argv[1]) as w:
     fix = w.add_connection('/gps/fix', 'sensor_msgs/msg/NavSatFix', typestore=ts)
     odo = w.add_connection('/odom', 'nav_msgs/msg/Odometry', typestore=ts)
     st = lambda child, tr, rot: T['geometry_msgs/msg/TransformStamped'](header=hdr(t0, 'base_link'), child_frame_id=child, transform=T['geometry_msgs/msg/Transform'](translation=tr, rotation=rot))
-    msg = T['tf2_msgs/msg/TFMessage'](transforms=[st('imu_link', v(0.2, 0.0, 0.1), q(0.0, 0.0, s, s)), st('gps', v(-0.3, 0.0, 0.8), q(0.0, 0.0, 0.0, 1.0))])
+    dyn = w.add_connection('/tf', 'tf2_msgs/msg/TFMessage', typestore=ts)
+    # The IMU through a chain on /tf_static (base_link -> mast -> imu_link)...
+    msg = T['tf2_msgs/msg/TFMessage'](transforms=[st('mast', v(0.2, 0.0, 0.0), q(0.0, 0.0, 0.0, 1.0)), T['geometry_msgs/msg/TransformStamped'](header=hdr(t0, 'mast'), child_frame_id='imu_link', transform=T['geometry_msgs/msg/Transform'](translation=v(0.0, 0.0, 0.1), rotation=q(0.0, 0.0, s, s)))])
     w.write(tf, int(t0 * 1e9), ts.serialize_ros1(msg, 'tf2_msgs/msg/TFMessage'))
+    # ...the antenna on /tf, constant; a tilting laser on /tf, moving (not a mount).
+    for k in range(10):
+        a = 0.1 * k
+        msg = T['tf2_msgs/msg/TFMessage'](transforms=[st('gps', v(-0.3, 0.0, 0.8), q(0.0, 0.0, 0.0, 1.0)), st('laser', v(0.0, 0.0, 0.5), q(0.0, math.sin(a / 2), 0.0, math.cos(a / 2)))])
+        w.write(dyn, int((t0 + k) * 1e9), ts.serialize_ros1(msg, 'tf2_msgs/msg/TFMessage'))
     for k in range(200):
         t = t0 + k * 0.05
         cov9 = np.zeros(9)
