@@ -362,7 +362,7 @@ fn read_db3(path: &Path) -> Result<Recorded, RosImportError> {
 /// frame and payload.
 type Decoded = (u32, i64, String, Payload);
 
-fn decode_message(enc: Encoding, role: &str, data: &[u8], count: u32) -> Result<Decoded, Box<dyn std::error::Error + Send + Sync>> {
+fn decode_message(enc: Encoding, role: &str, data: &[u8], count: u32) -> Result<Decoded, DecodeFailure> {
     let v = |v: ros1::Vector3| Vec3::new(v.x, v.y, v.z);
     Ok(match (enc, role) {
         (Encoding::Ros1, ROLE_IMU) => {
@@ -423,8 +423,14 @@ fn decode_message(enc: Encoding, role: &str, data: &[u8], count: u32) -> Result<
     })
 }
 
-/// A `/tf_static` message's transforms as (parent, child, pose).
-fn decode_tf(enc: Encoding, data: &[u8]) -> Result<Vec<(String, String, Pose)>, Box<dyn std::error::Error + Send + Sync>> {
+/// Why a message did not decode (the ROS 1 or the CDR decoder's error).
+type DecodeFailure = Box<dyn std::error::Error + Send + Sync>;
+
+/// A transform: (parent frame, child frame, pose of child in parent).
+type FrameEdge = (String, String, Pose);
+
+/// A `/tf_static` message's transforms.
+fn decode_tf(enc: Encoding, data: &[u8]) -> Result<Vec<FrameEdge>, DecodeFailure> {
     Ok(match enc {
         Encoding::Ros1 => ros1::TfMessage::decode(data)?
             .transforms
@@ -448,7 +454,7 @@ pub fn import_rosbags(bags: &[PathBuf], out_root: &Path, name: &str, opts: &Impo
     let mut kept: BTreeMap<&'static str, Vec<Kept>> = BTreeMap::new();
     let mut imported = BTreeMap::new();
     let mut left_out = Vec::new();
-    let mut statics: Vec<(String, String, Pose)> = Vec::new();
+    let mut statics: Vec<FrameEdge> = Vec::new();
     // `/tf` edges: (parent, child) -> (first pose, constant so far).
     let mut tf_edges: BTreeMap<(String, String), (Pose, bool)> = BTreeMap::new();
     let mut undecodable: BTreeMap<String, Undecodable> = BTreeMap::new();
@@ -495,7 +501,7 @@ pub fn import_rosbags(bags: &[PathBuf], out_root: &Path, name: &str, opts: &Impo
         let mut counts: BTreeMap<&str, u32> = BTreeMap::new();
         // A message that does not decode is left out and counted, with the first error: one
         // damaged message does not cost the rest of a recording.
-        let mut note_undecodable = |topic: &str, receive_ns: u64, e: Box<dyn std::error::Error + Send + Sync>| {
+        let mut note_undecodable = |topic: &str, receive_ns: u64, e: DecodeFailure| {
             let u = undecodable.entry(topic.to_string()).or_insert_with(|| Undecodable { messages: 0, first: format!("at {:.3} s: {e}", receive_ns as f64 * 1e-9) });
             u.messages += 1;
         };
@@ -543,7 +549,7 @@ pub fn import_rosbags(bags: &[PathBuf], out_root: &Path, name: &str, opts: &Impo
     });
     // Constant `/tf` edges count as static ones (a driver that publishes its mounts on /tf);
     // moving ones (a tilting laser) are not mounts.
-    let tf_constant: Vec<(String, String, Pose)> = tf_edges.into_iter().filter(|(_, (_, constant))| *constant).map(|((p, c), (pose, _))| (p, c, pose)).collect();
+    let tf_constant: Vec<FrameEdge> = tf_edges.into_iter().filter(|(_, (_, constant))| *constant).map(|((p, c), (pose, _))| (p, c, pose)).collect();
     let names_frame = |f: &str| statics.iter().chain(&tf_constant).any(|(p, c, _)| p == f || c == f);
     let base = opts.base_frame.clone().or(odom_child.clone()).or_else(|| names_frame("base_link").then(|| "base_link".to_string()));
     let mut mounts = BTreeMap::new();
@@ -647,7 +653,7 @@ fn strip_slash(frame: &str) -> &str {
 /// `child`'s pose in `parent` from the static transforms: through any chain of them (a robot's
 /// tree is `base_link -> sensor_mount -> imu_link`), walked either way (an edge read backwards
 /// is its inverse). The latest transform of an edge given twice wins.
-fn static_pose(statics: &[(String, String, Pose)], parent: &str, child: &str) -> Option<Pose> {
+fn static_pose(statics: &[FrameEdge], parent: &str, child: &str) -> Option<Pose> {
     // Breadth first from `parent`: each frame reached with its pose in `parent`.
     let mut reached: BTreeMap<&str, Pose> = BTreeMap::new();
     reached.insert(parent, Pose::IDENTITY);
@@ -802,7 +808,7 @@ mod tests {
             let q_w_imu = q_w_sb * mount;
             for k in 0..400 {
                 let t = (leg as i64 * 400 + k) * 25_000_000; // 40 Hz, 10 s a leg
-                p = p + q_w_sb.rotate(Vec3::new(1.0 * 0.025, 0.0, 0.0));
+                p += q_w_sb.rotate(Vec3::new(0.025, 0.0, 0.0)); // 1 m/s
                 // At constant speed the specific force is gravity, up in the IMU's frame.
                 let f_imu = q_w_imu.conj().rotate(Vec3::new(0.0, 0.0, g));
                 imu.push(kept(t, Payload::Imu(Imu { orientation: Some(q_w_imu), orientation_cov: [0.001, 0.0, 0.0, 0.0, 0.001, 0.0, 0.0, 0.0, 0.001], angular_velocity: Vec3::new(0.05, 0.0, 0.0), angular_velocity_cov: [0.0; 9], linear_acceleration: f_imu, linear_acceleration_cov: [0.0; 9] })));
