@@ -98,7 +98,7 @@ pub struct StreamCount {
     /// time in the merge).
     pub out_of_order: u64,
     /// Samples kept with an assumption in place of a missing part, by what was assumed (a
-    /// fix recorded without a covariance).
+    /// fix recorded without a covariance, an IMU orientation of unknown accuracy left out).
     #[serde(skip_serializing_if = "BTreeMap::is_empty")]
     pub assumed: BTreeMap<String, u64>,
 }

@@ -542,7 +542,7 @@ pub fn import_rosbags(bags: &[PathBuf], out_root: &Path, name: &str, opts: &Impo
         return Err(RosImportError::NothingToImport(bags.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")));
     }
 
-    // Mounts in `sb` = the odometry's child frame.
+    // Mounts in `sb`, the vehicle frame.
     let odom_child = kept.get(ROLE_ODOM).and_then(|v| v.first()).map(|k| match &k.payload {
         Payload::Odometry(o) => o.child_frame_id.to_string(),
         _ => unreachable!("odometry payloads"),
