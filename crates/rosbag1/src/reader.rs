@@ -260,7 +260,7 @@ impl<R: Read + Seek> Bag<R> {
         if data.len() != h.size as usize {
             return Err(chunk_err(format!("{} bytes once decompressed, its header says {}", data.len(), h.size)));
         }
-        let mut out = Vec::with_capacity(info.messages() as usize);
+        let mut out = Vec::with_capacity(message_capacity(info.messages(), data.len()));
         let mut counts: BTreeMap<u32, u32> = BTreeMap::new();
         let mut pos = 0;
         while pos < data.len() {
@@ -295,6 +295,16 @@ impl<R: Read + Seek> Bag<R> {
         out.sort_by_key(|(t, seq, _)| (*t, *seq));
         Ok(out)
     }
+}
+
+/// The smallest message record: header length, `op`, `conn` and `time` fields, data length.
+const MIN_MESSAGE_RECORD: usize = 4 + (4 + 4) + (4 + 9) + (4 + 13) + 4;
+
+/// Room for the messages a chunk's index claims, but never more than its bytes can hold: the
+/// index is read from the file, and a damaged one claiming billions made this allocate
+/// gigabytes before the chunk was checked against it (found by fuzz/ros1_bag_import).
+fn message_capacity(claimed: u64, chunk_bytes: usize) -> usize {
+    claimed.min((chunk_bytes / MIN_MESSAGE_RECORD) as u64) as usize
 }
 
 fn read_up_to(r: &mut impl Read, buf: &mut [u8]) -> std::io::Result<usize> {
@@ -398,6 +408,13 @@ impl<R: Read + Seek> Iterator for Messages<R> {
 
 #[cfg(test)]
 pub(crate) mod tests {
+    #[test]
+    fn the_room_for_a_chunks_messages_is_bounded_by_its_bytes_not_by_its_index() {
+        assert_eq!(super::message_capacity(3, 10_000), 3);
+        assert_eq!(super::message_capacity(u64::from(u32::MAX) * 40, 4096), 4096 / super::MIN_MESSAGE_RECORD);
+        assert_eq!(super::message_capacity(5, 0), 0);
+    }
+
     use super::*;
     use crate::record::write;
     use std::io::{Cursor, Write};
