@@ -552,6 +552,8 @@ pub fn import_rosbags(bags: &[PathBuf], out_root: &Path, name: &str, opts: &Impo
     let tf_constant: Vec<FrameEdge> = tf_edges.into_iter().filter(|(_, (_, constant))| *constant).map(|((p, c), (pose, _))| (p, c, pose)).collect();
     let names_frame = |f: &str| statics.iter().chain(&tf_constant).any(|(p, c, _)| p == f || c == f);
     let base = opts.base_frame.clone().or(odom_child.clone()).or_else(|| names_frame("base_link").then(|| "base_link".to_string()));
+    // /tf_static after the constant /tf edges, so that it wins where both give an edge.
+    let all_edges: Vec<FrameEdge> = tf_constant.iter().chain(&statics).cloned().collect();
     let mut mounts = BTreeMap::new();
     let mut extrinsics: BTreeMap<&str, Pose> = BTreeMap::new();
     for role in [ROLE_IMU, ROLE_GNSS, ROLE_ODOM] {
@@ -560,7 +562,8 @@ pub fn import_rosbags(bags: &[PathBuf], out_root: &Path, name: &str, opts: &Impo
         let b = base.as_deref().unwrap_or("?");
         let given = opts.mounts.get(role).copied();
         let from_static = base.as_deref().and_then(|b| static_pose(&statics, b, &frame));
-        let from_tf = base.as_deref().and_then(|b| static_pose(&[tf_constant.clone(), statics.clone()].concat(), b, &frame));
+        // Constant /tf edges only where /tf_static alone gives no chain.
+        let from_tf = if from_static.is_some() { None } else { base.as_deref().and_then(|b| static_pose(&all_edges, b, &frame)) };
         let is_base = role == ROLE_ODOM && base.as_deref() == odom_child.as_deref();
         let (pose, report) = match (given, from_static, from_tf) {
             (Some(p), _, _) => (p, mount_report("option", p, "given with --mount".into())),
